@@ -1,0 +1,44 @@
+# Two entry points for a fresh machine (see README): `make demo` and `make test`.
+# Both set everything up first (idempotent): system packages for headless MuJoCo
+# rendering and telemetry checks, the virtualenv in .venv/, the Python packages.
+
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+SYS_PKGS := libosmesa6 ffmpeg
+export MUJOCO_GL ?= osmesa
+export UMI_DATA ?= $(CURDIR)/umi_data
+export DAGSTER_HOME ?= $(UMI_DATA)/dagster_home
+
+.PHONY: setup system-packages demo test lint clean-data
+
+setup: system-packages $(STAMP)
+
+system-packages:
+	@missing=""; for p in $(SYS_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages:$$missing"; \
+	  SUDO=""; [ "$$(id -u)" -ne 0 ] && SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing >/dev/null; \
+	fi
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e ".[test]"
+	@touch $(STAMP)
+
+demo: setup
+	$(BIN)/umi synth --task cup_arrangement --scene demo_cup --demos 8 --seed 0 --overwrite
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+lint: setup
+	$(BIN)/ruff check umi_ops pipelines deploy tests benchmarks
+	$(BIN)/mypy
+
+clean-data:
+	rm -rf $(UMI_DATA)

@@ -1,0 +1,1 @@
+"""Ingest: the file registry of a scene's raw videos (read-only inputs)."""

@@ -1,0 +1,79 @@
+"""``umi synth``: record a virtual UMI session as GoPro MP4s with ground truth."""
+
+from __future__ import annotations
+
+import json
+import os
+from fractions import Fraction
+from pathlib import Path
+
+import typer
+
+
+def default_data_root() -> Path:
+    return Path(os.environ.get("UMI_DATA", "umi_data"))
+
+
+def main(
+    task: str = typer.Option("cup_arrangement", help="Virtual task (cup_arrangement, box_lift)."),
+    scene: str = typer.Option("demo_cup", help="Scene folder name under $UMI_DATA/sessions/."),
+    demos: int = typer.Option(8, help="Number of demonstrations."),
+    seed: int = typer.Option(0, help="Seed: the same seed gives the same session."),
+    grippers: int = typer.Option(1, help="1, or 2 for a bimanual session (box_lift)."),
+    width: int = typer.Option(640, help="Video width (4:3)."),
+    height: int = typer.Option(480, help="Video height."),
+    fps: str = typer.Option("30000/1001", help="Frame rate, e.g. 30000/1001 or 60000/1001."),
+    mirrors: bool = typer.Option(True, "--mirrors/--no-mirrors", help="Render the side mirrors."),
+    workers: int = typer.Option(2, help="Parallel render processes."),
+    overwrite: bool = typer.Option(False, help="Replace an existing scene folder."),
+    contact_sheet: Path | None = typer.Option(
+        None, "--contact-sheet", help="Also write a PNG contact sheet of frames (default: <scene>/contact_sheet.png)."
+    ),
+    no_sheet: bool = typer.Option(False, "--no-contact-sheet", help="Skip the contact sheet."),
+    data_root: Path | None = typer.Option(None, help="Data root (default $UMI_DATA or ./umi_data)."),
+) -> None:
+    """Render mapping, gripper calibration and demonstration videos of one virtual scene."""
+    from tqdm import tqdm
+
+    from umi_ops.sim.session import SynthConfig, SynthError, synthesize
+
+    try:
+        cfg = SynthConfig(
+            task=task, scene=scene, demos=demos, seed=seed, grippers=grippers, width=width, height=height,
+            fps=Fraction(fps), mirrors=mirrors, workers=workers, overwrite=overwrite,
+            data_root=data_root or default_data_root(),
+        )
+    except (SynthError, ValueError, ZeroDivisionError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    bar = tqdm(total=0, unit="frame", desc=f"synth {scene}", dynamic_ncols=True)
+
+    def progress(done: int, total: int) -> None:
+        if bar.total != total:
+            bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    try:
+        summary = synthesize(cfg, on_progress=progress)
+    except SynthError as e:
+        bar.close()
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    bar.close()
+    scene_dir = summary.scene_dir
+    typer.echo(f"wrote {scene_dir} in {summary.seconds:.1f} s ({summary.n_frames} frames)")
+    for v in summary.videos:
+        typer.echo(
+            f"  raw_videos/{v['file_name']}  {v['role']:<19} camera {v['serial']}  "
+            f"{v['n_frames']:>4} frames  {v['duration_s']:.1f} s"
+        )
+    typer.echo(f"  camera_intrinsics.json, masks/, ground_truth/ ({len(summary.videos)} videos + session.json)")
+    if not no_sheet:
+        from umi_ops.sim.contact_sheet import contact_sheet as make_sheet
+
+        out = contact_sheet or scene_dir / "contact_sheet.png"
+        vids = [(scene_dir / "raw_videos" / v["file_name"], f"{v['file_name']}  {v['role']}") for v in summary.videos]
+        make_sheet(vids, out)
+        typer.echo(f"contact sheet: {out}")
+    typer.echo(json.dumps({"scene_dir": str(scene_dir), "videos": len(summary.videos), "frames": summary.n_frames}))

@@ -1,0 +1,471 @@
+"""Synthesize a whole virtual UMI session: the MP4s a person would copy off the cameras,
+plus the ground truth beside them (DESIGN.md sections 3 and 6).
+
+Layout written under ``<data_root>/sessions/<scene>/``::
+
+    raw_videos/GH01xxxx.MP4          per camera: mapping, gripper calibration, demos
+    camera_intrinsics.json           UMI's JSON layout (the virtual lens)
+    masks/mask_mirror.png, ...       the mirror and lens regions, UMI's mask layout
+    ground_truth/<stem>.parquet      per video: frame poses, width, object poses
+    ground_truth/<stem>_imu.parquet  per video: true IMU samples and biases
+    ground_truth/session.json        cameras, roles, clock offsets, task facts per demo
+
+The session is assembled in ``<data_root>/tmp/`` and renamed into place when complete, so
+an interrupted run leaves no half-written scene (and every MP4 is itself written under a
+temporary name and renamed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from umi_ops import se3
+from umi_ops.camera.fisheye import UMI_HERO9_2_7K, FisheyeIntrinsics, write_text_atomic
+from umi_ops.config import UmiHardware
+from umi_ops.sim.gripper import GripperModel
+from umi_ops.sim.imu import ImuNoise, simulate_imu
+from umi_ops.sim.motion import DenseTrajectory, Keyframe, cam_to_tcp, keyframe_motion, spline_motion
+from umi_ops.sim.tasks import DemoPlan, get_task
+from umi_ops.sim.tasks.base import Task
+
+ROLES = ("mapping", "gripper_calibration", "demo")
+_ROLE_CODE = {"mapping": 1, "gripper_calibration": 2, "demo": 3}
+
+
+class SynthError(RuntimeError):
+    """A synthesis request that cannot be carried out (bad option, unwritable folder, existing scene)."""
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    task: str = "cup_arrangement"
+    scene: str = "demo_cup"
+    demos: int = 8
+    seed: int = 0
+    grippers: int = 1
+    data_root: Path = Path("umi_data")
+    width: int = 640
+    height: int = 480
+    fps: Fraction = Fraction(30000, 1001)
+    fov_deg: float = 155.0
+    mirrors: bool = True
+    mapping_s: float = 20.0
+    calibration_cycles: int = 6
+    crf: int = 18
+    workers: int = 2
+    overwrite: bool = False
+    camera_model: str = "HERO9 Black"
+
+    def __post_init__(self) -> None:
+        if self.demos < 0:
+            raise SynthError(f"--demos must be >= 0, got {self.demos}")
+        if self.grippers not in (1, 2):
+            raise SynthError(f"--grippers must be 1 or 2, got {self.grippers}")
+        if self.width <= 0 or self.height <= 0 or self.width * 3 != self.height * 4:
+            raise SynthError(f"resolution must be 4:3 like a GoPro's 2.7K, got {self.width}x{self.height}")
+        if self.fps <= 0:
+            raise SynthError(f"fps must be > 0, got {self.fps}")
+        if not 60.0 <= self.fov_deg <= 200.0:
+            raise SynthError(f"fov_deg must be in [60, 200], got {self.fov_deg}")
+        if not self.scene or "/" in self.scene or self.scene.startswith("."):
+            raise SynthError(f"scene name must be a plain folder name, got {self.scene!r}")
+        if self.calibration_cycles < 5:
+            raise SynthError(f"calibration_cycles must be >= 5 (UMI's protocol), got {self.calibration_cycles}")
+        try:
+            task = get_task(self.task)
+        except ValueError as e:
+            raise SynthError(str(e)) from None
+        if self.grippers not in task.gripper_counts:
+            counts = " or ".join(str(c) for c in task.gripper_counts)
+            raise SynthError(f"task {self.task!r} needs {counts} gripper(s), got --grippers {self.grippers}")
+
+    @property
+    def intrinsics(self) -> FisheyeIntrinsics:
+        """UMI's HERO9 + Max Lens Mod calibration, scaled to this resolution."""
+        from dataclasses import replace
+
+        return replace(UMI_HERO9_2_7K.scaled(self.width, self.height), fps=float(self.fps))
+
+    @property
+    def face_size(self) -> int:
+        """Cube-face render size: about one face pixel per fisheye pixel at the image centre."""
+        return int(np.ceil(2.1 * self.intrinsics.fx / 8) * 8)
+
+
+@dataclass(frozen=True)
+class VideoJob:
+    """One MP4 to render: camera ``camera`` records plan ``role``/``index``."""
+
+    file_name: str
+    role: str
+    index: int  # demo index (0 for mapping / calibration)
+    camera: int
+    serial: str
+    start_time_ns: int  # first frame on this camera's clock (ns since the Unix epoch)
+    t0: float  # first frame's time in the rollout (s)
+    n_frames: int
+    pair_id: str | None = None
+
+
+@dataclass
+class SessionSummary:
+    scene_dir: Path
+    videos: list[dict[str, Any]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def n_frames(self) -> int:
+        return sum(int(v["n_frames"]) for v in self.videos)
+
+
+# ----------------------------------------------------------------------------- plans
+def _rng(cfg: SynthConfig, *key: int) -> np.random.Generator:
+    return np.random.default_rng([cfg.seed, *key])
+
+
+def plan_for(cfg: SynthConfig, task: Task, role: str, index: int, camera: int, T_cam_tcp: np.ndarray) -> DemoPlan:
+    """The deterministic plan of a recording (the same for both cameras of a bimanual demo)."""
+    if role == "demo":
+        return task.plan_demo(_rng(cfg, 3, index), index, cfg.grippers, T_cam_tcp)
+    rng = _rng(cfg, _ROLE_CODE[role], camera)
+    traj = _mapping_motion(cfg, rng, T_cam_tcp) if role == "mapping" else _calibration_motion(cfg, rng)
+    trajs: list[DenseTrajectory] = [traj]
+    if camera == 1:  # gripper 1 records; gripper 0 stays parked (its trajectory slot is unused)
+        trajs = [_parked(traj), traj]
+    return DemoPlan(trajectories=trajs, initial_objects=task.rest_poses())
+
+
+def _parked(like: DenseTrajectory) -> DenseTrajectory:
+    n = len(like.t)
+    return DenseTrajectory(
+        t=like.t, p_tcp=np.tile([0.0, 0.0, -3.0], (n, 1)), R=np.tile(np.eye(3), (n, 1, 1)), width=np.zeros(n)
+    )
+
+
+def _mapping_motion(cfg: SynthConfig, rng: np.random.Generator, T_cam_tcp: np.ndarray) -> DenseTrajectory:
+    """A slow scan around the table from the demonstrator's side, the table tag in view most of the time."""
+    n_way = 9
+    az = np.linspace(-1.1, 1.1, n_way) * rng.choice([-1, 1]) + rng.normal(0, 0.05, n_way)
+    radius = rng.uniform(0.45, 0.6) + 0.12 * np.sin(np.linspace(0, 2 * np.pi, n_way)) + rng.normal(0, 0.02, n_way)
+    height = rng.uniform(0.3, 0.42) + 0.1 * np.cos(np.linspace(0, 3 * np.pi, n_way))
+    eye = np.stack([radius * np.sin(az), 0.05 - radius * np.cos(az), height], axis=1)
+    target = np.stack([rng.normal(0, 0.08, n_way), rng.normal(0.12, 0.08, n_way), np.zeros(n_way)], axis=1)
+    # Two glances past the table at the room (tag out of view), as a person looks around.
+    for k in (3, 6):
+        target[k] = eye[k] + 2.0 * (np.array([target[k][0], 0.9, 0.25]) - eye[k])
+    t_way = np.linspace(0, cfg.mapping_s, n_way)
+    t_way[1:-1] += rng.normal(0, 0.2, n_way - 2)
+    t_way = np.concatenate([[0.0], t_way[1:-1], [cfg.mapping_s]])
+    scan = spline_motion(t_way, eye, target, width=float(rng.uniform(0.05, 0.078)), rng=rng)
+    return cam_to_tcp(scan, T_cam_tcp)
+
+
+def _calibration_motion(cfg: SynthConfig, rng: np.random.Generator) -> DenseTrajectory:
+    """The gripper held still-ish over the table while the fingers open and close fully."""
+    p = (rng.uniform(-0.05, 0.05), rng.uniform(-0.12, -0.05), rng.uniform(0.1, 0.15))
+    yaw, pitch = rng.uniform(-0.2, 0.2), rng.uniform(0.5, 0.8)
+    kf = [Keyframe(p, yaw, pitch, 0.0, 0.078, hold=0.8)]
+    for _ in range(cfg.calibration_cycles):
+        kf.append(Keyframe(p, yaw, pitch, 0.0, rng.uniform(0.0, 0.004), duration=rng.uniform(0.6, 0.9),
+                           hold=rng.uniform(0.1, 0.3)))
+        kf.append(Keyframe(p, yaw, pitch, 0.0, rng.uniform(0.077, 0.08), duration=rng.uniform(0.6, 0.9),
+                           hold=rng.uniform(0.1, 0.3)))
+    kf[-1] = Keyframe(p, yaw, pitch, 0.0, kf[-1].width, duration=kf[-1].duration, hold=0.8)
+    return keyframe_motion(kf, rng)
+
+
+# ----------------------------------------------------------------------------- schedule
+def _serial(cfg: SynthConfig, camera: int) -> str:
+    digits = _rng(cfg, 99, camera).integers(0, 10, 9)
+    return "C3441" + "".join(str(int(d)) for d in digits)  # HERO9 Black serials start with C3441
+
+
+def schedule(cfg: SynthConfig) -> list[VideoJob]:
+    """Every recording of the session, in the order a person makes them, with clocks and file names."""
+    task = get_task(cfg.task)
+    hw = UmiHardware()
+    T_cam_tcp = hw.gripper.T_cam_tcp
+    rng = _rng(cfg, 7)
+    fps = float(cfg.fps)
+    epoch = int(1_780_000_000 + rng.integers(0, 86_400 * 30)) * 1_000_000_000  # mid 2026, UTC
+    # Cameras are synced (GoPro Labs QR): what remains is at most 1/60 s between any two.
+    offsets = rng.uniform(-1 / 120, 1 / 120, cfg.grippers)
+    counters = [1 + 500 * c for c in range(cfg.grippers)]
+    jobs: list[VideoJob] = []
+    wall = 0.0
+
+    def add(role: str, index: int, cams: list[int], duration: float) -> None:
+        nonlocal wall
+        pair = f"demo{index:03d}" if role == "demo" and len(cams) > 1 else None
+        for c in cams:
+            t0 = float(rng.uniform(0.0, 0.25)) if len(cams) > 1 else 0.0  # the two record buttons
+            n = int(np.floor((duration - t0 - 0.05) * fps))
+            start = epoch + int(round((wall + t0 + offsets[c]) * 1e9))
+            jobs.append(VideoJob(f"GH01{counters[c]:04d}.MP4", role, index, c, _serial(cfg, c), start, t0, n, pair))
+            counters[c] += 1
+        wall += duration + float(rng.uniform(4.0, 15.0))
+
+    for c in range(cfg.grippers):
+        for role in ("mapping", "gripper_calibration"):
+            add(role, 0, [c], plan_for(cfg, task, role, 0, c, T_cam_tcp).duration)
+    for d in range(cfg.demos):
+        add("demo", d, list(range(cfg.grippers)), plan_for(cfg, task, "demo", d, 0, T_cam_tcp).duration)
+    return jobs
+
+
+# ----------------------------------------------------------------------------- rendering
+_WORLD_CACHE: dict[tuple[Any, ...], Any] = {}
+
+
+def _world_and_renderer(cfg: SynthConfig, camera: int) -> tuple[Any, Any]:
+    from umi_ops.sim.render import FisheyeRenderer
+    from umi_ops.sim.world import VirtualWorld
+
+    key = (cfg.task, cfg.grippers, cfg.seed, cfg.width, cfg.height, cfg.mirrors, cfg.fov_deg, camera)
+    if key not in _WORLD_CACHE:
+        hw = UmiHardware()
+        gm = GripperModel(geometry=hw.gripper, mirrors_enabled=cfg.mirrors)
+        world = VirtualWorld(get_task(cfg.task), cfg.grippers, hw.tags, gm, cfg.seed, cfg.face_size)
+        renderer = FisheyeRenderer(world.model, camera, cfg.intrinsics, gm, cfg.face_size, np.radians(cfg.fov_deg / 2))
+        _WORLD_CACHE[key] = (world, renderer)
+    return _WORLD_CACHE[key]
+
+
+def ground_truth_table(states: list[Any], camera: int, start_time_ns: int, t0: float, fps: float,
+                       T_cam_tcp: np.ndarray, object_names: tuple[str, ...]) -> pa.Table:
+    """Per-frame ground truth (DESIGN.md section 6) of camera ``camera``'s video."""
+    n = len(states)
+    T_cam = np.stack([s.T_world_cam[camera] for s in states]) if n else np.zeros((0, 4, 4))
+    cols: dict[str, Any] = {
+        "frame_idx": np.arange(n, dtype=np.int32),
+        "t_ns": start_time_ns + np.rint(np.arange(n) / fps * 1e9).astype(np.int64),
+        "t_true_s": np.array([s.t - t0 for s in states]),
+    }
+    cols.update(se3.pose_columns("tcp", T_cam @ T_cam_tcp))
+    cols.update(se3.pose_columns("cam", T_cam))
+    cols["gripper_width"] = np.array([s.width[camera] for s in states])
+    for name in object_names:
+        cols.update(se3.pose_columns(name, np.stack([s.objects[name] for s in states]) if n else np.zeros((0, 4, 4))))
+    return pa.table(cols)
+
+
+def write_parquet_atomic(table: pa.Table, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any = None) -> dict[str, Any]:
+    """Render one recording into ``scene_dir``: the MP4, its ground truth and its true IMU."""
+    from umi_ops.gopro.writer import ImuSeries, write_gopro_mp4
+    from umi_ops.sim.world import rollout
+
+    task = get_task(cfg.task)
+    hw = UmiHardware()
+    T_cam_tcp = hw.gripper.T_cam_tcp
+    plan = plan_for(cfg, task, job.role, job.index, job.camera, T_cam_tcp)
+    world, renderer = _world_and_renderer(cfg, job.camera)
+    fps = float(cfg.fps)
+    frame_times = job.t0 + np.arange(job.n_frames) / fps
+    traj = plan.trajectories[job.camera]
+    p_cam, R_cam = traj.camera_arrays(T_cam_tcp)
+    imu = simulate_imu(traj.t, p_cam, R_cam, job.t0, job.t0 + job.n_frames / fps, ImuNoise(),
+                       _rng(cfg, 50 + _ROLE_CODE[job.role], job.index, job.camera))
+    t_ns = np.rint(imu.t * 1e9).astype(np.int64)
+    states: list[Any] = []
+
+    def frames() -> Iterator[np.ndarray]:
+        for st in rollout(world, plan.trajectories, plan.initial_objects, plan.attachments, frame_times, T_cam_tcp):
+            states.append(st)
+            yield renderer.render(world.data)
+
+    out = scene_dir / "raw_videos" / job.file_name
+    write_gopro_mp4(
+        out, frames(), fps=cfg.fps, width=cfg.width, height=cfg.height,
+        accl=ImuSeries(t_ns=t_ns, xyz=imu.accel_meas), gyro=ImuSeries(t_ns=t_ns, xyz=imu.gyro_meas),
+        serial=job.serial, model=cfg.camera_model, start_time_ns=job.start_time_ns, crf=cfg.crf,
+        on_frame=progress,
+    )
+    stem = Path(job.file_name).stem
+    gt = ground_truth_table(states, job.camera, job.start_time_ns, job.t0, fps, T_cam_tcp, task.object_names)
+    write_parquet_atomic(gt, scene_dir / "ground_truth" / f"{stem}.parquet")
+    imu_gt = pa.table({
+        "t_ns": job.start_time_ns + t_ns,
+        **{f"a{a}_true": imu.accel_true[:, i] for i, a in enumerate("xyz")},
+        **{f"g{a}_true": imu.gyro_true[:, i] for i, a in enumerate("xyz")},
+        **{f"a{a}_bias": imu.accel_bias[:, i] for i, a in enumerate("xyz")},
+        **{f"g{a}_bias": imu.gyro_bias[:, i] for i, a in enumerate("xyz")},
+    })
+    write_parquet_atomic(imu_gt, scene_dir / "ground_truth" / f"{stem}_imu.parquet")
+    return {
+        **asdict(job),
+        "gripper_id": job.camera,
+        "finger_tag_ids": list(hw.tags.finger_tag_ids[job.camera]),
+        "duration_s": job.n_frames / fps,
+        "n_imu_samples": int(len(t_ns)),
+        "task_info": plan.info if job.role == "demo" else {},
+    }
+
+
+# Worker-process entry points (top level so they pickle under the spawn start method).
+_PROGRESS_QUEUE: Any = None
+
+
+def _init_worker(queue: Any) -> None:
+    global _PROGRESS_QUEUE
+    _PROGRESS_QUEUE = queue
+
+
+def _worker(cfg: SynthConfig, job: VideoJob, scene_dir: Path) -> dict[str, Any]:
+    q = _PROGRESS_QUEUE
+    return render_video(cfg, job, scene_dir, progress=(lambda *_: q.put(1)) if q is not None else None)
+
+
+# ----------------------------------------------------------------------------- session
+def check_output(cfg: SynthConfig) -> Path:
+    """The final scene folder; raise :class:`SynthError` when it exists or cannot be written."""
+    root = Path(cfg.data_root)
+    if root.exists() and not root.is_dir():
+        raise SynthError(f"data root {root} is not a folder")
+    try:
+        (root / "sessions").mkdir(parents=True, exist_ok=True)
+        (root / "tmp").mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=root / "tmp"):
+            pass
+    except OSError as e:
+        raise SynthError(f"cannot write under {root}: {e.strerror or e}") from None
+    final = root / "sessions" / cfg.scene
+    if final.exists() and not cfg.overwrite:
+        raise SynthError(f"scene folder {final} already exists (use --overwrite to replace it)")
+    return final
+
+
+def synthesize(
+    cfg: SynthConfig,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> SessionSummary:
+    """Render the whole session; ``on_progress(done_frames, total_frames)`` is called as frames land."""
+    t_start = time.perf_counter()
+    final = check_output(cfg)
+    jobs = schedule(cfg)
+    total = sum(j.n_frames for j in jobs)
+    staging = Path(tempfile.mkdtemp(prefix=f"synth-{cfg.scene}-", dir=Path(cfg.data_root) / "tmp"))
+    try:
+        (staging / "raw_videos").mkdir()
+        results = _run_jobs(cfg, jobs, staging, total, on_progress)
+        results.sort(key=lambda r: r["start_time_ns"])
+        _write_side_files(cfg, staging, results)
+        if final.exists():
+            trash = final.with_name(f".{final.name}.old-{os.getpid()}")
+            os.replace(final, trash)
+            os.replace(staging, final)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(staging, final)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return SessionSummary(scene_dir=final, videos=results, seconds=time.perf_counter() - t_start)
+
+
+def _run_jobs(cfg: SynthConfig, jobs: list[VideoJob], staging: Path, total: int,
+              on_progress: Callable[[int, int], None] | None) -> list[dict[str, Any]]:
+    done = 0
+
+    def tick(*_: object) -> None:
+        nonlocal done
+        done += 1
+        if on_progress is not None:
+            on_progress(done, total)
+
+    if cfg.workers <= 1 or len(jobs) <= 1:
+        return [render_video(cfg, j, staging, progress=tick) for j in jobs]
+    import multiprocessing as mp
+    import queue as queue_mod
+
+    ctx = mp.get_context("spawn")
+    manager = ctx.Manager()
+    q = manager.Queue()
+    results: list[dict[str, Any]] = []
+    # Longest jobs first keeps both cores busy to the end.
+    order = sorted(jobs, key=lambda j: -j.n_frames)
+    with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(q,)) as ex:
+        futures = [ex.submit(_worker, cfg, j, staging) for j in order]
+        pending = set(futures)
+        while pending:
+            try:
+                while True:
+                    q.get(timeout=0.2)
+                    tick()
+            except queue_mod.Empty:
+                pass
+            for f in [f for f in pending if f.done()]:
+                pending.discard(f)
+                results.append(f.result())
+    while not q.empty():
+        q.get()
+        tick()
+    manager.shutdown()
+    return results
+
+
+def _write_side_files(cfg: SynthConfig, scene_dir: Path, videos: list[dict[str, Any]]) -> None:
+    import cv2
+
+    from umi_ops.sim.render import build_maps, region_masks
+
+    hw = UmiHardware()
+    intr = cfg.intrinsics
+    intr.save(scene_dir / "camera_intrinsics.json", extra={"virtual_camera": True, "fov_deg": cfg.fov_deg})
+    gm = GripperModel(geometry=hw.gripper, mirrors_enabled=cfg.mirrors)
+    maps = build_maps(intr, gm, cfg.face_size, np.radians(cfg.fov_deg / 2))
+    (scene_dir / "masks").mkdir(exist_ok=True)
+    for name, mask in region_masks(maps).items():
+        cv2.imwrite(str(scene_dir / "masks" / f"mask_{name}.png"), mask)
+    cameras = sorted({(v["camera"], v["serial"]) for v in videos})
+    manifest = {
+        "format": "umi-virtual-session/1",
+        "task": cfg.task,
+        "scene": cfg.scene,
+        "seed": cfg.seed,
+        "grippers": cfg.grippers,
+        "fps": [cfg.fps.numerator, cfg.fps.denominator],
+        "resolution": [cfg.width, cfg.height],
+        "fov_deg": cfg.fov_deg,
+        "mirrors": cfg.mirrors,
+        "T_cam_tcp_translation": list(hw.gripper.cam_tcp_translation),
+        "tags": asdict(hw.tags),
+        "imu_noise": asdict(ImuNoise()),
+        "cameras": [{"camera": c, "serial": s, "model": cfg.camera_model, "gripper_id": c,
+                     "finger_tag_ids": list(hw.tags.finger_tag_ids[c])} for c, s in cameras],
+        "videos": videos,
+    }
+    write_text_atomic(scene_dir / "ground_truth" / "session.json", json.dumps(manifest, indent=2, default=_json) + "\n")
+
+
+def _json(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serializable: {type(o)}")

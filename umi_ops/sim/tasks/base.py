@@ -1,0 +1,56 @@
+"""What a virtual task provides: its objects (MJCF), and a demonstrator that plans demos.
+
+N tasks + M methods = N + M code: a task is one module registered in
+:data:`umi_ops.sim.tasks.TASKS`; nothing else branches on task names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from umi_ops.sim.motion import DenseTrajectory
+from umi_ops.sim.scene import SceneAssets
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Attachment:
+    """While ``t_on <= t < t_off`` the object moves rigidly with gripper ``gripper``'s TCP
+    (the grasp: a constraint that engages only while the fingers hold it)."""
+
+    obj: str
+    gripper: int
+    t_on: float
+    t_off: float
+
+
+@dataclass
+class DemoPlan:
+    trajectories: list[DenseTrajectory]  # one per gripper (TCP motion)
+    initial_objects: dict[str, FloatArray]  # body name -> T_world_obj at t = 0
+    attachments: list[Attachment] = field(default_factory=list)
+    info: dict[str, Any] = field(default_factory=dict)  # task-specific ground truth (e.g. turn direction)
+
+    @property
+    def duration(self) -> float:
+        return min(tr.duration for tr in self.trajectories)
+
+
+class Task(Protocol):
+    name: str
+    gripper_counts: tuple[int, ...]  # supported numbers of grippers
+    object_names: tuple[str, ...]
+
+    def objects_xml(self, assets: SceneAssets, rng: np.random.Generator) -> str: ...
+
+    def rest_poses(self) -> dict[str, FloatArray]:
+        """Object poses for mapping and calibration videos (the scene as left on the table)."""
+        ...
+
+    def plan_demo(self, rng: np.random.Generator, demo_index: int, n_grippers: int, T_cam_tcp: FloatArray) -> DemoPlan:
+        ...
