@@ -1,0 +1,50 @@
+"""Shared fixtures: tiny virtual sessions rendered once per test run, the shared/ data folder."""
+
+from __future__ import annotations
+
+import os
+from fractions import Fraction
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    if not SHARED.is_dir():
+        pytest.skip(f"{SHARED} is absent")
+    return SHARED
+
+
+def tiny_config(root: Path, **kw: object):
+    from umi_ops.sim.session import SynthConfig
+
+    base: dict[str, object] = dict(
+        task="cup_arrangement", scene="tiny", demos=1, seed=3, grippers=1, data_root=root,
+        width=160, height=120, fps=Fraction(30000, 1001), mapping_s=4.0, calibration_cycles=5, workers=1,
+    )
+    base.update(kw)
+    return SynthConfig(**base)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="session")
+def tiny_session(tmp_path_factory: pytest.TempPathFactory):
+    """A 1-gripper session at 160x120: mapping, calibration and one demo (rendered once)."""
+    from umi_ops.sim.session import synthesize
+
+    root = tmp_path_factory.mktemp("umi_data")
+    return synthesize(tiny_config(root))
+
+
+@pytest.fixture(scope="session")
+def tiny_bimanual(tmp_path_factory: pytest.TempPathFactory):
+    """A 2-gripper box_lift session at 160x120 with one demo, rendered with 2 worker processes."""
+    from umi_ops.sim.session import synthesize
+
+    root = tmp_path_factory.mktemp("umi_data_bi")
+    return synthesize(tiny_config(root, task="box_lift", scene="tiny_bi", grippers=2, workers=2, mapping_s=3.0))
