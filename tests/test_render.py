@@ -53,7 +53,7 @@ def _tag_corners_world(size: float) -> np.ndarray:
     [
         ((0.0, -0.35, 0.3), (0.0, 0.0, 0.0)),  # tag near the image centre (front face)
         ((0.35, -0.3, 0.25), (0.45, 0.35, 0.0)),  # tag far to the left (side face, ~55 deg off axis)
-        ((-0.2, -0.25, 0.35), (0.05, 0.15, 0.0)),  # tag across a face seam
+        ((0.08, -0.32, 0.15), (0.45, 0.18, -0.11)),  # tag across the front/left face seam (x = -z)
     ],
 )
 def test_table_tag_lands_where_the_model_projects_it(rig, eye, target) -> None:

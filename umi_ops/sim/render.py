@@ -36,6 +36,11 @@ class FisheyeMaps:
     vignette: NDArray[np.float32]  # (H, W) gain in [0, 1]
 
 
+def mirror_render_size(face_size: int) -> int:
+    """Mirror views cover a few percent of the image: a third of a face's pixels per side is plenty."""
+    return max(48, int(np.ceil(face_size / 3 / 8) * 8))
+
+
 def build_maps(
     intr: FisheyeIntrinsics, gripper: GripperModel, face_size: int, theta_max: float
 ) -> FisheyeMaps:
@@ -66,11 +71,13 @@ def build_maps(
         hit, _ = mirror.hit(rays)
         sel = inside & hit
         mc = mirror_camera(mirror)
-        Fm = (face_size / 2) / np.tan(np.radians(mc.fovy_deg) / 2)
+        ms = mirror_render_size(face_size)
+        Fm = (ms / 2) / np.tan(np.radians(mc.fovy_deg) / 2)
+        cm = (ms - 1) / 2
         p = mirror.reflect_dir(rays[sel]) @ mc.R
         k = len(views)
-        map_x[sel] = Fm * p[:, 0] / p[:, 2] + c
-        map_y[sel] = Fm * p[:, 1] / p[:, 2] + c + k * face_size
+        map_x[sel] = Fm * p[:, 0] / p[:, 2] + cm
+        map_y[sel] = Fm * p[:, 1] / p[:, 2] + cm + k * face_size
         source[sel] = k
         views.append(f"mirror{m}")
     # Lens vignetting: a smooth fall-off towards the image circle, as a real fisheye shows.
@@ -102,6 +109,10 @@ class FisheyeRenderer:
         self.face_size = face_size
         self.maps = build_maps(intr, gripper, face_size, theta_max)
         self._renderer = mujoco.Renderer(model, face_size, face_size)
+        self._mirror_size = mirror_render_size(face_size)
+        self._mirror_renderer = (
+            mujoco.Renderer(model, self._mirror_size, self._mirror_size) if gripper.mirrors else None
+        )
         self._cams = [face_camera_name(gripper_index, f) for f in FACES] + [
             mirror_camera_name(gripper_index, k) for k in range(len(gripper.mirrors))
         ]
@@ -112,22 +123,34 @@ class FisheyeRenderer:
         self._opt_mirror.geomgroup[GROUP_HOUSING] = 0
         self._n_faces = len(FACES)
         self._vignette = self.maps.vignette[..., None]
+        self._closed = False
 
     def render(self, data: mujoco.MjData) -> Image:
         """(H, W, 3) uint8 RGB fisheye image."""
-        s = self.face_size
+        s, ms = self.face_size, self._mirror_size
         for k, cam in enumerate(self._cams):
-            opt = self._opt_face if k < self._n_faces else self._opt_mirror
-            self._renderer.update_scene(data, camera=cam, scene_option=opt)
-            self._renderer.render(out=self._atlas[k * s : (k + 1) * s])
+            if k < self._n_faces:
+                self._renderer.update_scene(data, camera=cam, scene_option=self._opt_face)
+                self._renderer.render(out=self._atlas[k * s : (k + 1) * s])
+            else:
+                assert self._mirror_renderer is not None
+                self._mirror_renderer.update_scene(data, camera=cam, scene_option=self._opt_mirror)
+                self._mirror_renderer.render(out=self._atlas[k * s : k * s + ms, :ms])
         img = cv2.remap(
             self._atlas, self.maps.map_x, self.maps.map_y, cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0),
         )
+        # Lens softness (a real GoPro image is not pixel-sharp) also hides the renders' aliasing.
+        img = cv2.GaussianBlur(img, (3, 3), 0.6)
         return (img * self._vignette).astype(np.uint8)
 
     def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
         self._renderer.close()
+        if self._mirror_renderer is not None:
+            self._mirror_renderer.close()
 
     def __enter__(self) -> FisheyeRenderer:
         return self

@@ -286,7 +286,7 @@ def build_scene_xml(
   <visual>
     <headlight diffuse="0 0 0" specular="0 0 0" ambient="0.42 0.42 0.42"/>
     <map znear="0.004" zfar="6"/>
-    <quality shadowsize="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="16" numstacks="8" numquads="1"/>
     <global offwidth="{offscreen_size}" offheight="{offscreen_size}"/>
   </visual>
   <asset>

@@ -17,6 +17,7 @@ temporary name and renamed).
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import shutil
@@ -241,6 +242,7 @@ def _world_and_renderer(cfg: SynthConfig, camera: int) -> tuple[Any, Any]:
         gm = GripperModel(geometry=hw.gripper, mirrors_enabled=cfg.mirrors)
         world = VirtualWorld(get_task(cfg.task), cfg.grippers, hw.tags, gm, cfg.seed, cfg.face_size)
         renderer = FisheyeRenderer(world.model, camera, cfg.intrinsics, gm, cfg.face_size, np.radians(cfg.fov_deg / 2))
+        atexit.register(renderer.close)  # free the GL context before the interpreter tears down
         _WORLD_CACHE[key] = (world, renderer)
     return _WORLD_CACHE[key]
 
