@@ -53,7 +53,9 @@ class Synth:
     @staticmethod
     def accl_signal(t_ns: np.ndarray) -> np.ndarray:
         t = t_ns / 1e9
-        return np.stack([0.8 * np.sin(2.0 * t), -9.81 + 0.3 * np.cos(3.0 * t), 1.5 * np.sin(0.7 * t) + 0.2], axis=1)
+        return np.stack(
+            [0.8 * np.sin(2.0 * t), -9.81 + 0.3 * np.cos(3.0 * t), 1.5 * np.sin(0.7 * t) + 0.2], axis=1
+        )
 
     @staticmethod
     def gyro_signal(t_ns: np.ndarray) -> np.ndarray:
@@ -87,10 +89,15 @@ class Synth:
         ta, tg = times(accl_rate), times(gyro_rate)
         accl = ImuSeries(ta, self.accl_signal(ta))
         gyro = ImuSeries(tg, self.gyro_signal(tg))
-        args: dict[str, Any] = dict(
-            fps=self.fps, width=self.width, height=self.height, accl=accl, gyro=gyro,
-            serial=self.serial, start_time_ns=self.start_ns,
-        )  # fmt: skip
+        args: dict[str, Any] = {
+            "fps": self.fps,
+            "width": self.width,
+            "height": self.height,
+            "accl": accl,
+            "gyro": gyro,
+            "serial": self.serial,
+            "start_time_ns": self.start_ns,
+        }
         args.update(kw)
         out = write_gopro_mp4(path, frame_iter if frame_iter is not None else self.frames(), **args)
         return Written(out, accl, gyro)

@@ -17,7 +17,11 @@ UMI_R_IMU_CAM_OPENICC = np.array([[-1, 0, 0], [0, 0, -1], [0, -1, 0]], dtype=flo
 #: UMI's production setting (gopro10_maxlens_fisheye_setting_v1_720.yaml) IMU.T_b_c1 rotation:
 #: perm_mat @ OpenICC calibration, i.e. applied to gopro-telemetry's stored order (Z, X, Y).
 UMI_T_B_C1_STORED = np.array(
-    [[0.00156717, -0.99997878, 0.00632289], [-0.99996531, -0.00161881, -0.00817069], [0.00818075, -0.00630987, -0.99994663]]
+    [
+        [0.00156717, -0.99997878, 0.00632289],
+        [-0.99996531, -0.00161881, -0.00817069],
+        [0.00818075, -0.00630987, -0.99994663],
+    ]
 )
 
 

@@ -38,8 +38,20 @@ def test_repeat_is_big_endian_16_bit() -> None:
     assert decode_numeric(k).shape == (300, 3)
 
 
-_NP = {"b": np.int8, "B": np.uint8, "s": np.int16, "S": np.uint16, "h": np.int16, "H": np.uint16,
-       "l": np.int32, "L": np.uint32, "j": np.int64, "J": np.uint64, "f": np.float32, "d": np.float64}
+_NP = {
+    "b": np.int8,
+    "B": np.uint8,
+    "s": np.int16,
+    "S": np.uint16,
+    "h": np.int16,
+    "H": np.uint16,
+    "l": np.int32,
+    "L": np.uint32,
+    "j": np.int64,
+    "J": np.uint64,
+    "f": np.float32,
+    "d": np.float64,
+}
 
 
 @pytest.mark.parametrize(
@@ -129,7 +141,9 @@ def test_nesting_and_several_devices() -> None:
             encode_numeric("GYRO", "s", np.array([[1, 2, 3], [4, 5, 6], [7, 8, 9]], np.int16)),
         ],
     )
-    devc = encode_nested("DEVC", [encode_numeric("DVID", "L", np.array([1], np.uint32)), encode_string("DVNM", "Camera"), strm])
+    devc = encode_nested(
+        "DEVC", [encode_numeric("DVID", "L", np.array([1], np.uint32)), encode_string("DVNM", "Camera"), strm]
+    )
     klvs = parse_klv(devc + devc + b"\x00" * 8)  # payloads laid end to end, trailing padding
     assert [k.key for k in klvs] == ["DEVC", "DEVC"]
     s = klvs[1].find("STRM")

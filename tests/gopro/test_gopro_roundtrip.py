@@ -32,7 +32,10 @@ def test_camera_and_video_facts_round_trip(written, synth) -> None:
 
 def test_imu_values_round_trip_within_scal_quantization(written) -> None:
     g = read_gopro(written.path)
-    for stream, series, scal in ((g.accl, written.accl, HERO9_ACCL_SCAL), (g.gyro, written.gyro, HERO9_GYRO_SCAL)):
+    for stream, series, scal in (
+        (g.accl, written.accl, HERO9_ACCL_SCAL),
+        (g.gyro, written.gyro, HERO9_GYRO_SCAL),
+    ):
         assert stream is not None
         assert len(stream) == len(series)
         assert stream.orin == "ZXY"
@@ -170,8 +173,17 @@ def test_writer_validates_inputs(tmp_path: Path, synth) -> None:
         ImuSeries(np.array([0, 1], np.int64), np.zeros((3, 3)))
     empty = ImuSeries(np.zeros(0, np.int64), np.zeros((0, 3)))
     with pytest.raises(ValueError, match="accl and gyro"):
-        write_gopro_mp4(tmp_path / "e.MP4", synth.frames(), fps=synth.fps, width=64, height=48, accl=empty,
-                        gyro=empty, serial="C1", start_time_ns=synth.start_ns)
+        write_gopro_mp4(
+            tmp_path / "e.MP4",
+            synth.frames(),
+            fps=synth.fps,
+            width=64,
+            height=48,
+            accl=empty,
+            gyro=empty,
+            serial="C1",
+            start_time_ns=synth.start_ns,
+        )
     with pytest.raises(ValueError, match="even"):
         synth.write(tmp_path / "o.MP4", width=63)
     assert not (tmp_path / "e.MP4").exists()

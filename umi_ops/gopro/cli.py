@@ -12,6 +12,7 @@ import datetime as _dt
 import os
 import tempfile
 from pathlib import Path
+from typing import Annotated
 
 import pyarrow.parquet as pq
 import typer
@@ -48,25 +49,27 @@ def _describe(g: GoProFile) -> list[str]:
     lines.append(f"duration:   {g.duration_s:.3f} s ({g.n_payloads} telemetry payloads)")
     if g.video is not None:
         v = g.video
-        lines.append(f"start:      {_fmt_time(g.start_t_ns)}" + (f", timecode {g.timecode}" if g.timecode else ""))
+        lines.append(
+            f"start:      {_fmt_time(g.start_t_ns)}" + (f", timecode {g.timecode}" if g.timecode else "")
+        )
         lines.append(
             f"video:      {v.codec} {v.width}x{v.height}, {v.fps} fps ({float(v.fps):.3f}), {v.n_frames} frames"
         )
     else:
         lines.append("video:      none (payload file; times count from the first payload)")
     lines.append("imu:")
-    for s in (g.accl, g.gyro):
-        if s is not None:
-            lines.append(_imu_line(s))
+    for imu in (g.accl, g.gyro):
+        if imu is not None:
+            lines.append(_imu_line(imu))
     if g.accl is None and g.gyro is None:
         lines.append("  none")
-    others = [s for s in g.streams if s.key not in ("ACCL", "GYRO")]
+    others = [info for info in g.streams if info.key not in ("ACCL", "GYRO")]
     if others:
         lines.append("other streams:")
-        for s in others:
-            rate = f"{s.rate_hz:.2f} Hz" if s.rate_hz else "rate unknown"
-            name = f" {s.name}" if s.name else ""
-            lines.append(f"  {s.device}/{s.key}:{name} ({s.n_samples} samples, {rate})")
+        for info in others:
+            rate = f"{info.rate_hz:.2f} Hz" if info.rate_hz else "rate unknown"
+            name = f" {info.name}" if info.name else ""
+            lines.append(f"  {info.device}/{info.key}:{name} ({info.n_samples} samples, {rate})")
     if g.warnings:
         lines.append("warnings:")
         lines.extend(f"  {w}" for w in g.warnings)
@@ -86,13 +89,17 @@ def _write_parquet_atomic(table: object, path: Path) -> None:
 
 
 def main(
-    file: Path = typer.Argument(..., help="GoPro .MP4/.MOV, or a .raw/.gpmf file of GPMF payloads."),
-    imu_out: Path | None = typer.Option(
-        None, "--imu-out", help="Write the imu table (camera frame, m/s² and rad/s) to this Parquet file."
-    ),
-    video_id: str | None = typer.Option(
-        None, "--video-id", help="video_id column of the imu table (default: the file name's stem)."
-    ),
+    file: Annotated[Path, typer.Argument(help="GoPro .MP4/.MOV, or a .raw/.gpmf file of GPMF payloads.")],
+    imu_out: Annotated[
+        Path | None,
+        typer.Option(
+            "--imu-out", help="Write the imu table (camera frame, m/s² and rad/s) to this Parquet file."
+        ),
+    ] = None,
+    video_id: Annotated[
+        str | None,
+        typer.Option("--video-id", help="video_id column of the imu table (default: the file name's stem)."),
+    ] = None,
 ) -> None:
     """Show what a GoPro MP4 (or .raw/.gpmf payload file) holds; export its IMU."""
     try:

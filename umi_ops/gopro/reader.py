@@ -397,6 +397,13 @@ def _time_stream(
         ends.append(starts[i + 1] if nxt is not None and nxt.payload == c.payload + 1 else None)
     span = sum((e - s) for s, e in zip(starts, ends, strict=True) if e is not None and e > s)
     count = sum(c.n for c, e, s in zip(chunks, ends, starts, strict=True) if e is not None and e > s)
+    # Across a skipped payload TSMP still tells how many samples lie between two starts.
+    for i, (a, b) in enumerate(itertools.pairwise(chunks)):
+        if ends[i] is None and a.tsmp is not None and b.tsmp is not None and starts[i + 1] > starts[i]:
+            between = (b.tsmp - b.n) - (a.tsmp - a.n)
+            if between >= a.n:
+                span += starts[i + 1] - starts[i]
+                count += between
     rate: float | None = None
     if span > 0 and count > 0:
         rate = count * NS_PER_S / span
