@@ -88,3 +88,21 @@ def test_every_payload_corrupted(written, tmp_path: Path) -> None:
     p = tmp_path / "all_bad.MP4"
     p.write_bytes(bytes(data))
     _raises(read_gopro, p, "every telemetry payload is corrupted")
+
+
+def test_plain_remux_loses_serial_but_keeps_telemetry(written, tmp_path: Path) -> None:
+    """ffmpeg keeps the gpmd track with -copy_unknown but drops moov/udta/GPMF and mvhd's date."""
+    import shutil
+    import subprocess
+
+    if shutil.which("ffmpeg") is None:
+        pytest.skip("ffmpeg is not installed")
+    out = tmp_path / "remux.MP4"
+    cmd = ["ffmpeg", "-v", "error", "-y", "-i", str(written.path), "-map", "0:0", "-map", "0:1", "-c", "copy"]
+    subprocess.run([*cmd, "-copy_unknown", str(out)], check=True, capture_output=True, timeout=60)
+    g = read_gopro(out)
+    assert g.serial is None
+    assert g.model == "HERO9 Black"  # from DVNM in the payloads
+    assert g.accl is not None and len(g.accl) == len(written.accl)
+    if g.creation_time_ns is None:
+        assert g.start_t_ns is None and any("start time unknown" in w for w in g.warnings)

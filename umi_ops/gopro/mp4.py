@@ -29,12 +29,14 @@ __all__ = [
     "Movie",
     "Mp4Error",
     "SampleTable",
+    "TelemetryPayload",
     "Timecode",
     "Track",
     "iter_boxes",
     "read_movie",
     "read_sample",
     "read_timecode",
+    "telemetry_payloads",
     "telemetry_track",
     "top_level_boxes",
 ]
@@ -471,6 +473,42 @@ def read_sample(f: BinaryIO, table: SampleTable, i: int) -> bytes:
     if len(data) != n:
         raise Mp4Error(f"truncated: sample {i} has {len(data)} of {n} bytes")
     return data
+
+
+@dataclass(frozen=True)
+class TelemetryPayload:
+    """One ``gpmd`` sample: its bytes, and its time and duration in the track's ticks."""
+
+    index: int
+    data: bytes
+    time: int  # media ticks, edit-list offset removed (movie time)
+    duration: int
+    timescale: int
+
+    @property
+    def time_ns(self) -> int:
+        return self.time * 1_000_000_000 // self.timescale
+
+    @property
+    def duration_ns(self) -> int:
+        return self.duration * 1_000_000_000 // self.timescale
+
+
+def telemetry_payloads(movie: Movie) -> Iterator[TelemetryPayload]:
+    """Every payload of the GPMF track in order (raises :class:`Mp4Error` without one)."""
+    t = telemetry_track(movie)
+    if t is None:
+        raise Mp4Error("no GPMF telemetry track (handler 'meta', sample format 'gpmd')")
+    ts = t.timescale or 1000
+    with open(movie.path, "rb") as f:
+        for i in range(len(t.samples)):
+            yield TelemetryPayload(
+                i,
+                read_sample(f, t.samples, i),
+                int(t.samples.times[i]) - t.media_time,
+                int(t.samples.durations[i]),
+                ts,
+            )
 
 
 def read_timecode(movie: Movie) -> Timecode | None:

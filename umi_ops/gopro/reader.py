@@ -61,8 +61,8 @@ from umi_ops.gopro.mp4 import (
     Mp4Error,
     Track,
     read_movie,
-    read_sample,
     read_timecode,
+    telemetry_payloads,
     telemetry_track,
 )
 
@@ -211,7 +211,8 @@ class GoProFile:
     """Everything :func:`read_gopro` learns about one file.
 
     ``start_t_ns``: first video frame on the camera clock, ns since the Unix epoch (None for
-    payload files). ``creation_time_ns``: mvhd creation time (1-s resolution). ``timecode``:
+    payload files, or when the MP4 has no creation time; IMU ``t_ns`` then count from the first
+    frame). ``creation_time_ns``: mvhd creation time (1-s resolution). ``timecode``:
     the tmcd label ("HH:MM:SS:FF") or None. ``warnings``: what was skipped or assumed."""
 
     path: Path
@@ -593,10 +594,12 @@ def _start_time_ns(movie: Movie, warns: list[str]) -> tuple[int | None, int | No
         if creation_ns is None:
             warns.append("no creation time and no timecode: start time unknown")
         return creation_ns, creation_ns, None
-    tod = tc.seconds_of_day_ns()
     if creation_ns is None:
-        warns.append("no creation time: start time is the timecode's time of day on 1970-01-01")
-        return tod, None, str(tc)
+        warns.append(
+            f"no creation time (mvhd): start time unknown (timecode {tc} gives only the time of day)"
+        )
+        return None, None, str(tc)
+    tod = tc.seconds_of_day_ns()
     day = NS_PER_S * 86_400
     midnight = creation_ns - creation_ns % day
     start = min((midnight + k * day + tod for k in (-1, 0, 1)), key=lambda s: abs(s - creation_ns))
@@ -639,24 +642,18 @@ def read_gopro(path: str | os.PathLike[str]) -> GoProFile:
     start_t_ns, creation_ns, tc_label = _start_time_ns(movie, warns)
 
     payloads: list[_Payload] = []
-    st = track.samples
-    ts = track.timescale or 1000
-    with open(p, "rb") as f:
-        for i in range(len(st)):
-            t_ns = (int(st.times[i]) - track.media_time) * NS_PER_S // ts
-            d_ns = int(st.durations[i]) * NS_PER_S // ts
+    try:
+        for tp in telemetry_payloads(movie):
             try:
-                raw = read_sample(f, st, i)
-            except Mp4Error as e:
-                raise GoProError(f"{p}: {e}") from e
-            try:
-                devices = parse_klv(raw)
+                devices = parse_klv(tp.data)
                 if not devices or devices[0].key != "DEVC":
                     raise KLVError("payload does not start with DEVC")
             except KLVError as e:
-                warns.append(f"payload {i} (t={t_ns / NS_PER_S:.3f} s) corrupted ({e}); skipped")
+                warns.append(f"payload {tp.index} (t={tp.time_ns / NS_PER_S:.3f} s) corrupted ({e}); skipped")
                 devices = []
-            payloads.append(_Payload(i, t_ns, d_ns, devices))
+            payloads.append(_Payload(tp.index, tp.time_ns, tp.duration_ns, devices))
+    except Mp4Error as e:
+        raise GoProError(f"{p}: {e}") from e
     if payloads and all(not pl.devices for pl in payloads):
         raise GoProError(f"{p}: every telemetry payload is corrupted ({warns[-1] if warns else ''})")
     tel = _assemble(payloads, start_t_ns or 0, _pick_model(settings, None, firmware), warns)
