@@ -15,6 +15,7 @@ from umi_ops.gopro.mp4 import (
     Timecode,
     iter_boxes,
     read_movie,
+    telemetry_track,
     top_level_boxes,
 )
 from umi_ops.gopro.reader import read_gopro
@@ -87,3 +88,29 @@ def test_box_headers_64_bit_size_and_overruns() -> None:
         list(iter_boxes(parent, 8, len(parent)))
     with pytest.raises(Mp4Error, match="not an MP4"):
         top_level_boxes(io.BytesIO(b"hello, this is plain text"), 25)
+
+
+def test_writer_patches_handler_and_sample_format(written, tmp_path: Path) -> None:
+    """If a muxer labels the data track differently, the writer's moov patch restores meta/gpmd."""
+    from umi_ops.gopro.writer import _patch_moov
+
+    data = written.path.read_bytes()
+    with open(written.path, "rb") as f:
+        moov = top_level_boxes(f, len(data))[-1]
+    body = bytearray(data[moov.body : moov.end])
+    trak = [b for b in iter_boxes(bytes(body), 0, len(body)) if b.type == "trak"][1]
+    mdia = next(b for b in iter_boxes(bytes(body), trak.body, trak.end) if b.type == "mdia")
+    kids = {b.type: b for b in iter_boxes(bytes(body), mdia.body, mdia.end)}
+    body[kids["hdlr"].body + 8 : kids["hdlr"].body + 12] = b"data"
+    stbl = next(b for b in iter_boxes(bytes(body), kids["minf"].body, kids["minf"].end) if b.type == "stbl")
+    stsd = next(b for b in iter_boxes(bytes(body), stbl.body, stbl.end) if b.type == "stsd")
+    body[stsd.body + 12 : stsd.body + 16] = b"mp4s"
+    broken, fixed = tmp_path / "broken.MP4", tmp_path / "fixed.MP4"
+    broken.write_bytes(data[: moov.body] + bytes(body))
+    assert telemetry_track(read_movie(broken)) is None
+    fixed.write_bytes(data[: moov.start] + _box(b"moov", _patch_moov(bytes(body), 1, "C123", "HERO9 Black")))
+    m = read_movie(fixed)
+    t = telemetry_track(m)
+    assert t is not None and (t.handler_type, t.sample_format) == ("meta", "gpmd")
+    assert m.udta["GPMF"].count(b"CASN") == 1  # the existing GPMF box is replaced, not duplicated
+    assert read_gopro(fixed).serial == "C123"

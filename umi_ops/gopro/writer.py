@@ -213,7 +213,8 @@ def _timecode(start_time_ns: int, fps: Fraction) -> str:
     """HH:MM:SS:FF of the first frame: time of day, FF whole frames into the second."""
     tod = start_time_ns % (86_400 * _NS)
     sec, frac = divmod(tod, _NS)
-    ff = frac * fps.numerator // (_NS * fps.denominator)
+    # whole frames, with 1 us of slack so a start on the frame grid (ns-truncated) keeps its frame
+    ff = (frac + 1_000) * fps.numerator // (_NS * fps.denominator)
     return f"{sec // 3600:02d}:{sec // 60 % 60:02d}:{sec % 60:02d}:{ff:02d}"
 
 
@@ -255,28 +256,32 @@ def _patch_moov(moov_body: bytes, data_track_index: int | None, serial: str, mod
     """New moov body: udta gets a GPMF box; the data track's hdlr/stsd say 'meta'/'gpmd'."""
     trak_i = -1
 
-    def fix_trak(b: Box, raw: bytes) -> bytes | None:
-        """Same-size edits of hdlr handler type and stsd sample format, if needed."""
+    def fix_trak(raw: bytes) -> bytes:
+        """Same-size edits, if needed: mdia/hdlr handler type 'meta', stbl/stsd format 'gpmd'."""
+        buf = bytearray(raw)
 
-        def walk(buf: bytearray, start: int, end: int) -> None:
-            for c in iter_boxes(bytes(buf), start, end):
-                if c.type in ("mdia", "minf", "stbl"):
-                    walk(buf, c.body, c.end)
-                elif c.type == "hdlr" and buf[c.body + 8 : c.body + 12] != b"meta":
-                    buf[c.body + 8 : c.body + 12] = b"meta"
-                elif c.type == "stsd" and buf[c.body + 12 : c.body + 16] != b"gpmd":
-                    buf[c.body + 12 : c.body + 16] = b"gpmd"
+        def child(start: int, end: int, kind: str) -> Box | None:
+            return next((c for c in iter_boxes(raw, start, end) if c.type == kind), None)
 
-        arr = bytearray(raw)
-        walk(arr, 8, len(arr))
-        return bytes(arr)
+        mdia = child(8, len(raw), "mdia")
+        if mdia is None:
+            return raw
+        hdlr = child(mdia.body, mdia.end, "hdlr")
+        if hdlr is not None:
+            buf[hdlr.body + 8 : hdlr.body + 12] = b"meta"  # version/flags(4), pre_defined(4), type
+        minf = child(mdia.body, mdia.end, "minf")
+        stbl = child(minf.body, minf.end, "stbl") if minf is not None else None
+        stsd = child(stbl.body, stbl.end, "stsd") if stbl is not None else None
+        if stsd is not None:
+            buf[stsd.body + 12 : stsd.body + 16] = b"gpmd"  # version/flags, count, entry size, format
+        return bytes(buf)
 
     def edit(b: Box, raw: bytes) -> bytes | None:
         nonlocal trak_i
         if b.type == "trak":
             trak_i += 1
             if trak_i == data_track_index:
-                return fix_trak(b, raw)
+                return fix_trak(raw)
         if b.type == "udta":
             kids = _rebuild(raw, b.header, len(raw), lambda c, r: b"" if c.type == "GPMF" else None)
             return _box("udta", kids + _box("GPMF", _gpmf_udta_body(serial, model)))
