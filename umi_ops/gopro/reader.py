@@ -7,7 +7,8 @@ Entry points: :func:`read_gopro` for ``.MP4``/``.MOV`` files, :func:`read_gpmf_p
 Time. Every time is int64 nanoseconds. ``GoProFile.start_t_ns`` is the time of the first
 video frame on the camera clock, in ns since the Unix epoch: the date of ``mvhd``'s
 creation time combined with the time of day of the ``tmcd`` timecode (the creation time
-alone has 1-s resolution; the timecode has one frame). GoPro cameras do not know their time
+alone has 1-s resolution; the timecode has one frame; without a creation time the start is
+unknown, None). GoPro cameras do not know their time
 zone, so "UTC" here is whatever the camera clock was set to. IMU sample times ``t_ns`` are
 on the same clock: ``start_t_ns`` plus the time since the first frame. Within a stream, the
 samples of one payload are spread linearly between that payload's start and the next
@@ -23,7 +24,9 @@ Axes. ``ImuStream.xyz_stored`` is the data in the file's stored channel order (a
 ``SCAL``); ``ImuStream.xyz`` is in the OpenCV camera frame (x right, y down, z forward) of
 DESIGN.md section 4: ``ORIN`` (or ``ORIO`` + ``MTRX``) names the GoPro body axis of every
 stored channel, and :data:`R_CAM_GOPRO` turns GoPro body axes into camera axes (see the
-derivation beside it). Accelerations in m/s², angular rates in rad/s.
+derivation beside it). Files that write no ORIN (HERO5, early HERO6 firmware, Fusion) get
+their model's documented order ("ZXY", "YxZ", "yXZ") and a warning. Accelerations in m/s²,
+angular rates in rad/s.
 
 The ``imu`` table. One row per gyroscope sample: when the accelerometer and the gyroscope run
 at different rates (HERO5: gyroscope at twice the accelerometer rate) or on different time
