@@ -33,6 +33,12 @@ def tiny_config(root: Path, **kw: object):
 
 
 @pytest.fixture(scope="session")
+def make_tiny_config():
+    """``make_tiny_config(root, **overrides)`` -> a tiny SynthConfig."""
+    return tiny_config
+
+
+@pytest.fixture(scope="session")
 def tiny_session(tmp_path_factory: pytest.TempPathFactory):
     """A 1-gripper session at 160x120: mapping, calibration and one demo (rendered once)."""
     from umi_ops.sim.session import synthesize

@@ -152,10 +152,19 @@ def spline_motion(
     n = int(np.floor(t_way[-1] * DENSE_RATE_HZ)) + 1
     t = np.arange(n) / DENSE_RATE_HZ
     eye = CubicSpline(t_way, p_way, bc_type="clamped")(t)
-    tgt = CubicSpline(t_way, target_way, bc_type="clamped")(t)
+    # Spline the viewing direction, not the look-at point: far and near targets would make the
+    # interpolated point swing under the camera (a flip about the optical axis at the nadir).
+    fwd_way = np.asarray(target_way, float) - np.asarray(p_way, float)
+    fwd_way /= np.linalg.norm(fwd_way, axis=1, keepdims=True)
+    fwd = CubicSpline(t_way, fwd_way, bc_type="clamped")(t)
+    fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
     dp, dr = hand_noise(t, rng, scale=0.7)
     eye = eye + dp
-    R = np.stack([se3.look_at(e, g)[:3, :3] for e, g in zip(eye, tgt, strict=True)])
+    z = fwd
+    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=2)  # columns: camera axes in the world
     R = R @ Rotation.from_euler("xyz", dr).as_matrix()
     return DenseTrajectory(t=t, p_tcp=eye, R=R, width=np.full(n, width))
 

@@ -169,8 +169,7 @@ def _mapping_motion(cfg: SynthConfig, rng: np.random.Generator, T_cam_tcp: np.nd
     for k in (3, 6):
         target[k] = eye[k] + 2.0 * (np.array([target[k][0], 0.9, 0.25]) - eye[k])
     t_way = np.linspace(0, cfg.mapping_s, n_way)
-    t_way[1:-1] += rng.normal(0, 0.2, n_way - 2)
-    t_way = np.concatenate([[0.0], t_way[1:-1], [cfg.mapping_s]])
+    t_way[1:-1] += rng.uniform(-0.15, 0.15, n_way - 2) * (cfg.mapping_s / (n_way - 1))  # uneven pace
     scan = spline_motion(t_way, eye, target, width=float(rng.uniform(0.05, 0.078)), rng=rng)
     return cam_to_tcp(scan, T_cam_tcp)
 
@@ -195,6 +194,17 @@ def _serial(cfg: SynthConfig, camera: int) -> str:
     return "C3441" + "".join(str(int(d)) for d in digits)  # HERO9 Black serials start with C3441
 
 
+def snap_to_timecode(t_ns: int, fps: Fraction) -> int:
+    """The first time at or after ``t_ns`` that a frame-accurate timecode (HH:MM:SS:FF) can state."""
+    ns = 1_000_000_000
+    sec, frac = divmod(int(t_ns), ns)
+    ff = -(-frac * fps.numerator // (ns * fps.denominator))  # ceil
+    snapped = sec * ns + ff * ns * fps.denominator // fps.numerator
+    if ff * fps.denominator >= fps.numerator or snapped < t_ns:  # no such frame left in this second
+        return (sec + 1) * ns
+    return snapped
+
+
 def schedule(cfg: SynthConfig) -> list[VideoJob]:
     """Every recording of the session, in the order a person makes them, with clocks and file names."""
     task = get_task(cfg.task)
@@ -214,8 +224,10 @@ def schedule(cfg: SynthConfig) -> list[VideoJob]:
         pair = f"demo{index:03d}" if role == "demo" and len(cams) > 1 else None
         for c in cams:
             t0 = float(rng.uniform(0.0, 0.25)) if len(cams) > 1 else 0.0  # the two record buttons
+            wanted = epoch + int(round((wall + t0 + offsets[c]) * 1e9))
+            start = snap_to_timecode(wanted, cfg.fps)  # a GoPro starts on a timecode frame
+            t0 += (start - wanted) / 1e9
             n = int(np.floor((duration - t0 - 0.05) * fps))
-            start = epoch + int(round((wall + t0 + offsets[c]) * 1e9))
             jobs.append(VideoJob(f"GH01{counters[c]:04d}.MP4", role, index, c, _serial(cfg, c), start, t0, n, pair))
             counters[c] += 1
         wall += duration + float(rng.uniform(4.0, 15.0))
