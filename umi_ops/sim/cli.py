@@ -46,13 +46,13 @@ def main(
     except (SynthError, ValueError, ZeroDivisionError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
-    bar = tqdm(total=0, unit="frame", desc=f"synth {scene}", dynamic_ncols=True)
+    bar = tqdm(total=0, unit="frame", desc=f"synth {scene}", dynamic_ncols=True, mininterval=0.5)
 
     def progress(done: int, total: int) -> None:
         if bar.total != total:
             bar.total = total
-        bar.n = done
-        bar.refresh()
+            bar.refresh()
+        bar.update(done - bar.n)
 
     try:
         summary = synthesize(cfg, on_progress=progress)
