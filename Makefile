@@ -33,7 +33,7 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/umi synth --task cup_arrangement --scene demo_cup --demos 8 --seed 0 --overwrite
 
-test: setup
+test: setup lint
 	$(BIN)/python -m pytest -q
 
 lint: setup

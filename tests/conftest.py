@@ -24,10 +24,10 @@ def shared_dir() -> Path:
 def tiny_config(root: Path, **kw: object):
     from umi_ops.sim.session import SynthConfig
 
-    base: dict[str, object] = dict(
-        task="cup_arrangement", scene="tiny", demos=1, seed=3, grippers=1, data_root=root,
-        width=160, height=120, fps=Fraction(30000, 1001), mapping_s=4.0, calibration_cycles=5, workers=1,
-    )
+    base: dict[str, object] = {
+        "task": "cup_arrangement", "scene": "tiny", "demos": 1, "seed": 3, "grippers": 1, "data_root": root,
+        "width": 160, "height": 120, "fps": Fraction(30000, 1001), "mapping_s": 4.0, "calibration_cycles": 5, "workers": 1,
+    }
     base.update(kw)
     return SynthConfig(**base)  # type: ignore[arg-type]
 

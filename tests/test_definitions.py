@@ -7,8 +7,8 @@ import hashlib
 import pyarrow.parquet as pq
 from dagster import DagsterInstance, materialize
 
-from pipelines.definitions import defs
 from pipelines.assets.ingest import raw_videos
+from pipelines.definitions import defs
 from pipelines.resources import UmiData
 
 

@@ -86,7 +86,10 @@ def rotation_angle(R_a: FloatArray, R_b: FloatArray) -> FloatArray:
     return np.asarray(Rotation.from_matrix(rel.reshape(-1, 3, 3)).magnitude()).reshape(rel.shape[:-2])
 
 
-def look_at(eye: FloatArray, target: FloatArray, up: FloatArray = np.array([0.0, 0.0, 1.0])) -> FloatArray:
+_WORLD_UP = np.array([0.0, 0.0, 1.0])
+
+
+def look_at(eye: FloatArray, target: FloatArray, up: FloatArray = _WORLD_UP) -> FloatArray:
     """``T_world_cam`` of an OpenCV camera (z forward, y down) at ``eye`` looking at ``target``."""
     eye = np.asarray(eye, dtype=np.float64)
     z = np.asarray(target, dtype=np.float64) - eye

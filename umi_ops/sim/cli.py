@@ -14,6 +14,12 @@ def default_data_root() -> Path:
     return Path(os.environ.get("UMI_DATA", "umi_data"))
 
 
+_SHEET_OPTION = typer.Option(
+    None, "--contact-sheet", help="Where to write the PNG contact sheet (default: <scene>/contact_sheet.png)."
+)
+_ROOT_OPTION = typer.Option(None, help="Data root (default $UMI_DATA or ./umi_data).")
+
+
 def main(
     task: str = typer.Option("cup_arrangement", help="Virtual task (cup_arrangement, box_lift)."),
     scene: str = typer.Option("demo_cup", help="Scene folder name under $UMI_DATA/sessions/."),
@@ -26,11 +32,9 @@ def main(
     mirrors: bool = typer.Option(True, "--mirrors/--no-mirrors", help="Render the side mirrors."),
     workers: int = typer.Option(2, help="Parallel render processes."),
     overwrite: bool = typer.Option(False, help="Replace an existing scene folder."),
-    contact_sheet: Path | None = typer.Option(
-        None, "--contact-sheet", help="Also write a PNG contact sheet of frames (default: <scene>/contact_sheet.png)."
-    ),
+    contact_sheet: Path | None = _SHEET_OPTION,
     no_sheet: bool = typer.Option(False, "--no-contact-sheet", help="Skip the contact sheet."),
-    data_root: Path | None = typer.Option(None, help="Data root (default $UMI_DATA or ./umi_data)."),
+    data_root: Path | None = _ROOT_OPTION,
 ) -> None:
     """Render mapping, gripper calibration and demonstration videos of one virtual scene."""
     from tqdm import tqdm

@@ -37,7 +37,7 @@ def contact_sheet(
         if not frames:
             continue
         h, w = frames[0].shape[:2]
-        th = int(round(tile_width * h / w))
+        th = round(tile_width * h / w)
         tiles = [cv2.resize(f, (tile_width, th), interpolation=cv2.INTER_AREA) for f in frames]
         row = np.hstack(tiles)
         bar = np.full((22, row.shape[1], 3), 255, np.uint8)

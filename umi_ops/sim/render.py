@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import Self
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
@@ -152,7 +153,7 @@ class FisheyeRenderer:
         if self._mirror_renderer is not None:
             self._mirror_renderer.close()
 
-    def __enter__(self) -> FisheyeRenderer:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -115,7 +115,7 @@ def _room(assets: SceneAssets, rng: np.random.Generator) -> str:
         "wall_e": ((hx, 0, z0 + h / 2), (hy, h / 2), (-1.0, 0.0, 0.0)),
         "wall_w": ((-hx, 0, z0 + h / 2), (hy, h / 2), (1.0, 0.0, 0.0)),
     }
-    for name, (pos, size, normal) in walls.items():
+    for name, (centre, half, normal) in walls.items():
         if name == "wall_e":
             assets.texture(name, textures.plain_texture(int(rng.integers(1 << 30))))
         else:
@@ -123,7 +123,7 @@ def _room(assets: SceneAssets, rng: np.random.Generator) -> str:
         nz = np.asarray(normal)
         R = np.stack([np.cross(up, nz), up, nz], axis=1)
         parts.append(
-            f'<geom name="{name}" type="plane" size="{size[0]} {size[1]} 0.05" pos="{vec(pos)}" '
+            f'<geom name="{name}" type="plane" size="{half[0]} {half[1]} 0.05" pos="{vec(centre)}" '
             f'quat="{mj_quat(R)}" material="{name}"/>'
         )
     assets.texture("ceiling", textures.plain_texture(int(rng.integers(1 << 30)), 128, (240, 240, 238)))

@@ -224,7 +224,7 @@ def schedule(cfg: SynthConfig) -> list[VideoJob]:
         pair = f"demo{index:03d}" if role == "demo" and len(cams) > 1 else None
         for c in cams:
             t0 = float(rng.uniform(0.0, 0.25)) if len(cams) > 1 else 0.0  # the two record buttons
-            wanted = epoch + int(round((wall + t0 + offsets[c]) * 1e9))
+            wanted = epoch + round((wall + t0 + offsets[c]) * 1e9)
             start = snap_to_timecode(wanted, cfg.fps)  # a GoPro starts on a timecode frame
             t0 += (start - wanted) / 1e9
             n = int(np.floor((duration - t0 - 0.05) * fps))
@@ -336,7 +336,7 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
         "gripper_id": job.camera,
         "finger_tag_ids": list(hw.tags.finger_tag_ids[job.camera]),
         "duration_s": job.n_frames / fps,
-        "n_imu_samples": int(len(t_ns)),
+        "n_imu_samples": len(t_ns),
         "task_info": plan.info if job.role == "demo" else {},
     }
 

@@ -32,7 +32,7 @@ def rich_texture(seed: int, size: int = 512, palette: tuple[tuple[int, int, int]
     """A cluttered, feature-rich RGB texture: noise background, shapes, strokes and print-like text."""
     rng = np.random.default_rng(seed)
     if palette is None:
-        palette = tuple(tuple(int(c) for c in rng.integers(30, 230, 3)) for _ in range(6))
+        palette = tuple((int(c[0]), int(c[1]), int(c[2])) for c in rng.integers(30, 230, (6, 3)))
     base = np.asarray(palette[0], dtype=np.float64)
     noise = _value_noise(rng, size)[..., None]
     img = (base * (0.55 + 0.6 * noise)).clip(0, 255).astype(np.uint8)
@@ -65,7 +65,7 @@ def rich_texture(seed: int, size: int = 512, palette: tuple[tuple[int, int, int]
 def wood_texture(seed: int, size: int = 1024, tint: tuple[int, int, int] = (196, 170, 132)) -> Image:
     """Wood-grain-like texture with knots and scratches (a table top or floor boards)."""
     rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:size, 0:size].astype(np.float64) / size
+    yy, _xx = np.mgrid[0:size, 0:size].astype(np.float64) / size
     warp = _value_noise(rng, size, octaves=4)
     grain = 0.5 + 0.5 * np.sin(2 * np.pi * (yy * 38 + 2.5 * warp))
     fine = _value_noise(rng, size, octaves=6)
@@ -101,7 +101,7 @@ def aruco_texture(dictionary: str, tag_id: int, margin_ratio: float, px_per_cell
     cells = d.markerSize + 2
     side = cells * px_per_cell
     tag = cv2.aruco.generateImageMarker(d, tag_id, side)
-    m = int(round(margin_ratio * side))
+    m = round(margin_ratio * side)
     tag = cv2.copyMakeBorder(tag, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
     return np.ascontiguousarray(np.repeat(tag[..., None], 3, axis=2))
 

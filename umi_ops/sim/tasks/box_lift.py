@@ -22,9 +22,9 @@ GRASP_INSET = 0.035  # TCP this far inboard of each box end
 
 
 class BoxLift:
-    name = "box_lift"
-    gripper_counts = (2,)
-    object_names = ("box",)
+    name: str = "box_lift"
+    gripper_counts: tuple[int, ...] = (2,)
+    object_names: tuple[str, ...] = ("box",)
 
     def objects_xml(self, assets: SceneAssets, rng: np.random.Generator) -> str:
         assets.texture("box", textures.rich_texture(int(rng.integers(1 << 30)), 512))

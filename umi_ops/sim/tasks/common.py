@@ -9,7 +9,8 @@ from umi_ops.sim.motion import Keyframe
 
 def travel_time(a: np.ndarray, b: np.ndarray, rng: np.random.Generator, tempo: float) -> float:
     """Seconds a person takes to move the gripper from ``a`` to ``b`` (0.18-0.32 m/s, at least 0.5 s)."""
-    return float(max(0.5, np.linalg.norm(np.asarray(b) - np.asarray(a)) / rng.uniform(0.18, 0.32)) * tempo)
+    dist = float(np.linalg.norm(np.asarray(b) - np.asarray(a)))
+    return max(0.5, dist / float(rng.uniform(0.18, 0.32))) * tempo
 
 
 def arrival_times(keyframes: list[Keyframe]) -> list[float]:

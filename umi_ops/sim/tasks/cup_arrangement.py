@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from umi_ops import se3
 from umi_ops.sim import textures
 from umi_ops.sim.motion import Keyframe, keyframe_motion
-from umi_ops.sim.scene import SceneAssets, mj_quat, vec
+from umi_ops.sim.scene import SceneAssets, vec
 from umi_ops.sim.tasks.base import Attachment, DemoPlan, FloatArray
 from umi_ops.sim.tasks.common import arrival_times, travel_time
 
@@ -27,9 +27,9 @@ HANDLE_GOAL_YAW = np.pi  # handle along world -x
 
 
 class CupArrangement:
-    name = "cup_arrangement"
-    gripper_counts = (1,)
-    object_names = ("cup", "saucer")
+    name: str = "cup_arrangement"
+    gripper_counts: tuple[int, ...] = (1,)
+    object_names: tuple[str, ...] = ("cup", "saucer")
 
     def objects_xml(self, assets: SceneAssets, rng: np.random.Generator) -> str:
         assets.texture("cup", textures.rich_texture(int(rng.integers(1 << 30)), 256,
@@ -118,7 +118,7 @@ class CupArrangement:
         cup0 = se3.make_T(Rotation.from_euler("z", psi0), np.array([*cup_xy, 0.0]))
         return DemoPlan(
             trajectories=[traj],
-            initial_objects={"cup": cup0, "saucer": se3.translation(*saucer_xy, 0.0)},
+            initial_objects={"cup": cup0, "saucer": se3.translation(float(saucer_xy[0]), float(saucer_xy[1]), 0.0)},
             attachments=[Attachment("cup", 0, t_on, t_off)],
             info={
                 "handle_start_yaw": float(psi0),
