@@ -20,7 +20,9 @@ HW = UmiHardware()
 
 @pytest.fixture(scope="module")
 def rig():
-    gm = GripperModel()
+    # Mirrors off: they would hide the low periphery where these poses put the tag; the
+    # cube-face geometry is what is under test here (mirrors have their own tests below).
+    gm = GripperModel(mirrors_enabled=False)
     intr = UMI_HERO9_2_7K.scaled(640, 480)
     world = VirtualWorld(get_task("cup_arrangement"), 1, HW.tags, gm, seed=0, face_size=400)
     world.reset(get_task("cup_arrangement").rest_poses())

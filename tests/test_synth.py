@@ -36,7 +36,16 @@ def test_layout_of_a_session(tiny_session) -> None:
         assert (d / "ground_truth" / f"{stem}_imu.parquet").is_file()
     intr = FisheyeIntrinsics.load(d / "camera_intrinsics.json")
     assert (intr.width, intr.height) == (160, 120)
-    assert (d / "masks" / "mask_mirror.png").is_file()
+    import cv2
+
+    masks = {n: cv2.imread(str(d / "masks" / f"mask_{n}.png"), cv2.IMREAD_GRAYSCALE) > 0
+             for n in ("mirror", "lens", "finger_only", "gripper_only", "slam_mask")}
+    assert all(m.shape == (120, 160) for m in masks.values())
+    assert masks["mirror"].any() and masks["finger_only"].any()
+    assert np.all(masks["slam_mask"][masks["mirror"] | masks["gripper_only"]])  # SLAM masks both
+    assert np.all(masks["gripper_only"][masks["finger_only"] & ~masks["mirror"]])
+    ys = np.nonzero(masks["finger_only"])[0]
+    assert ys.min() > 0.5 * 120  # fingers at the bottom of the image
     assert not list(d.rglob("*.partial")) and not list((d.parent.parent / "tmp").iterdir())
 
 

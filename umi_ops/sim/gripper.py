@@ -80,14 +80,14 @@ class Mirror:
 def _mirror(side: int) -> Mirror:
     # Chief ray from the lens to the mirror centre is ~75 deg off axis, low in the image;
     # it reflects into a forward view from a viewpoint displaced sideways (the virtual camera).
-    center = np.array([side * 0.066, 0.036, 0.022])
+    center = np.array([side * 0.07, 0.038, 0.036])
     d_in = center / np.linalg.norm(center)
     d_out = np.array([-side * 0.30, 0.16, 1.0])
     d_out /= np.linalg.norm(d_out)
     n = d_out - d_in  # points back towards the camera side of the mirror
     n /= np.linalg.norm(n)
     return Mirror(
-        center=tuple(center), normal=tuple(n), axis_u=(0.0, 1.0, 0.0), half_u=0.022, half_v=0.016
+        center=tuple(center), normal=tuple(n), axis_u=(0.0, 1.0, 0.0), half_u=0.03, half_v=0.024
     )
 
 

@@ -145,6 +145,29 @@ class FisheyeRenderer:
         img = cv2.GaussianBlur(img, (3, 3), 0.6)
         return (img * self._vignette).astype(np.uint8)
 
+    def render_geom_ids(self, data: mujoco.MjData) -> NDArray[np.int32]:
+        """(H, W) id of the geom each fisheye pixel sees directly (-1: none or outside the lens).
+
+        Mirror pixels report the mirror geom itself (the view through it is not followed).
+        """
+        s = self.face_size
+        atlas = np.full((s * self._n_faces, s), -1, dtype=np.int32)
+        self._renderer.enable_segmentation_rendering()
+        try:
+            for k, cam in enumerate(self._cams[: self._n_faces]):
+                self._renderer.update_scene(data, camera=cam, scene_option=self._opt_face)
+                seg = self._renderer.render()
+                atlas[k * s : (k + 1) * s] = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+        finally:
+            self._renderer.disable_segmentation_rendering()
+        remapped = cv2.remap(atlas.astype(np.float32), self.maps.map_x, self.maps.map_y, cv2.INTER_NEAREST,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
+        ids: NDArray[np.int32] = np.asarray(remapped).astype(np.int32)
+        mirror = np.isin(self.maps.source, [i for i, v in enumerate(self.maps.views) if v.startswith("mirror")])
+        ids[(self.maps.source < 0)] = -1
+        ids[mirror & (ids < 0)] = -1
+        return ids
+
     def close(self) -> None:
         if self._closed:
             return

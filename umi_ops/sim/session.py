@@ -453,8 +453,10 @@ def _write_side_files(cfg: SynthConfig, scene_dir: Path, videos: list[dict[str, 
     intr.save(scene_dir / "camera_intrinsics.json", extra={"virtual_camera": True, "fov_deg": cfg.fov_deg})
     gm = GripperModel(geometry=hw.gripper, mirrors_enabled=cfg.mirrors)
     maps = build_maps(intr, gm, cfg.face_size, np.radians(cfg.fov_deg / 2))
+    masks = region_masks(maps)
+    masks.update(gripper_masks(cfg, gm, masks["mirror"]))
     (scene_dir / "masks").mkdir(exist_ok=True)
-    for name, mask in region_masks(maps).items():
+    for name, mask in masks.items():
         cv2.imwrite(str(scene_dir / "masks" / f"mask_{name}.png"), mask)
     cameras = sorted({(v["camera"], v["serial"]) for v in videos})
     manifest = {
@@ -475,6 +477,39 @@ def _write_side_files(cfg: SynthConfig, scene_dir: Path, videos: list[dict[str, 
         "videos": videos,
     }
     write_text_atomic(scene_dir / "ground_truth" / "session.json", json.dumps(manifest, indent=2, default=_json) + "\n")
+
+
+def gripper_masks(cfg: SynthConfig, gm: GripperModel, mirror: np.ndarray) -> dict[str, np.ndarray]:
+    """UMI's mask layout for the virtual camera (255 = masked): ``finger_only`` (fingers and finger
+    tags over the whole stroke), ``gripper_only`` (fingers plus housing and mirror frames) and
+    ``slam_mask`` (gripper plus mirror regions: what SLAM must not track)."""
+    import mujoco
+
+    from umi_ops.sim.gripper import GROUP_FINGERS, GROUP_HOUSING, GROUP_MIRROR
+    from umi_ops.sim.render import FisheyeRenderer
+    from umi_ops.sim.world import VirtualWorld
+
+    hw = UmiHardware()
+    task = get_task(cfg.task)
+    world = VirtualWorld(task, cfg.grippers, hw.tags, gm, cfg.seed, cfg.face_size)
+    world.reset(task.rest_poses())
+    groups = world.model.geom_group
+    fingers = np.zeros(mirror.shape, bool)
+    gripper = np.zeros(mirror.shape, bool)
+    # Camera high in the room looking along +y: nothing but the gripper within a metre of the lens.
+    T = se3.look_at(np.array([0.0, -0.5, 1.0]), np.array([0.0, 1.0, 1.0]))
+    with FisheyeRenderer(world.model, 0, cfg.intrinsics, gm, cfg.face_size, np.radians(cfg.fov_deg / 2)) as r:
+        for width in np.linspace(0.0, hw.gripper.max_width, 9):
+            world.set_gripper(0, T, float(width))
+            mujoco.mj_forward(world.model, world.data)
+            ids = r.render_geom_ids(world.data)
+            g = np.where(ids >= 0, groups[np.clip(ids, 0, None)], -1)
+            fingers |= g == GROUP_FINGERS
+            gripper |= np.isin(g, [GROUP_FINGERS, GROUP_HOUSING, GROUP_MIRROR])
+    gripper &= mirror == 0
+    slam = gripper | (mirror > 0)
+    return {k: (m * 255).astype(np.uint8) for k, m in
+            (("finger_only", fingers), ("gripper_only", gripper), ("slam_mask", slam))}
 
 
 def _json(o: Any) -> Any:
