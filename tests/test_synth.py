@@ -152,3 +152,20 @@ def test_plans_are_deterministic(tmp_path, make_tiny_config) -> None:
     a = plan_for(cfg, get_task(cfg.task), "demo", 0, 0, HW.gripper.T_cam_tcp)
     b = plan_for(cfg, get_task(cfg.task), "demo", 0, 0, HW.gripper.T_cam_tcp)
     np.testing.assert_array_equal(a.trajectories[0].p_tcp, b.trajectories[0].p_tcp)
+
+
+def test_motion_blur_only_where_the_image_moves() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from umi_ops.sim.motion import DENSE_RATE_HZ, DenseTrajectory
+    from umi_ops.sim.session import blur_subframes
+
+    t = np.arange(0, 2.0, 1 / DENSE_RATE_HZ)
+    yaw = np.where(t < 1.0, 0.0, 3.0 * (t - 1.0))  # still for 1 s, then turning at 3 rad/s
+    R = Rotation.from_euler("z", yaw[:, None]).as_matrix()
+    traj = DenseTrajectory(t=t, p_tcp=np.zeros((len(t), 3)), R=R, width=np.zeros(len(t)))
+    frames = np.arange(0.1, 1.9, 1 / 30)
+    n = blur_subframes(traj, frames, 1 / 120, 189.0)
+    assert np.all(n[frames < 0.95] == 1)
+    assert np.all(n[frames > 1.05] >= 3)  # 3 rad/s * 8.3 ms * 189 px = 4.7 px of blur
+    assert np.all(blur_subframes(traj, frames, 0.0, 189.0) == 1)

@@ -67,6 +67,7 @@ class SynthConfig:
     mapping_s: float = 20.0
     calibration_cycles: int = 6
     crf: int = 18
+    exposure_s: float = 1 / 120  # shutter time; fast motion is blurred over it (0: no motion blur)
     workers: int = 2
     overwrite: bool = False
     camera_model: str = "HERO9 Black"
@@ -84,6 +85,8 @@ class SynthConfig:
             raise SynthError(f"fov_deg must be in [60, 200], got {self.fov_deg}")
         if not self.scene or "/" in self.scene or self.scene.startswith("."):
             raise SynthError(f"scene name must be a plain folder name, got {self.scene!r}")
+        if not 0 <= self.exposure_s < 1 / float(self.fps):
+            raise SynthError(f"exposure_s must be in [0, 1/fps), got {self.exposure_s}")
         if self.calibration_cycles < 5:
             raise SynthError(f"calibration_cycles must be >= 5 (UMI's protocol), got {self.calibration_cycles}")
         try:
@@ -259,6 +262,23 @@ def _world_and_renderer(cfg: SynthConfig, camera: int) -> tuple[Any, Any]:
     return _WORLD_CACHE[key]
 
 
+def blur_subframes(traj: DenseTrajectory, frame_times: np.ndarray, exposure_s: float, focal_px: float,
+                   max_sub: int = 4, px_per_sub: float = 1.5) -> np.ndarray:
+    """Renders to average per frame (1 = sharp): enough that each step moves the image < ~1.5 px.
+
+    Image motion over the exposure is estimated from the camera's rotation (focal * angle) and
+    translation (focal * distance / 0.3 m, a typical depth on a table top).
+    """
+    if exposure_s <= 0:
+        return np.ones(len(frame_times), dtype=np.int64)
+    i0 = traj.index(frame_times - exposure_s / 2)
+    i1 = traj.index(frame_times + exposure_s / 2)
+    ang = se3.rotation_angle(traj.R[i0], traj.R[i1])
+    dist = np.linalg.norm(traj.p_tcp[i1] - traj.p_tcp[i0], axis=1)
+    blur_px = focal_px * (ang + dist / 0.3)
+    return np.clip(np.ceil(blur_px / px_per_sub), 1, max_sub).astype(np.int64)
+
+
 def ground_truth_table(states: list[Any], camera: int, start_time_ns: int, t0: float, fps: float,
                        T_cam_tcp: np.ndarray, object_names: tuple[str, ...]) -> pa.Table:
     """Per-frame ground truth (DESIGN.md section 6) of camera ``camera``'s video."""
@@ -308,10 +328,23 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
     t_ns = np.rint(imu.t * 1e9).astype(np.int64)
     states: list[Any] = []
 
+    blur = blur_subframes(traj, frame_times, cfg.exposure_s, cfg.intrinsics.fx)
+
     def frames() -> Iterator[np.ndarray]:
-        for st in rollout(world, plan.trajectories, plan.initial_objects, plan.attachments, frame_times, T_cam_tcp):
+        for k, st in enumerate(rollout(world, plan.trajectories, plan.initial_objects, plan.attachments,
+                                       frame_times, T_cam_tcp)):
             states.append(st)
-            yield renderer.render(world.data)
+            n_sub = int(blur[k])
+            if n_sub <= 1:
+                yield renderer.render(world.data)
+                continue
+            # Motion blur: average renders spread over the exposure, centred on the frame time.
+            acc = np.zeros((cfg.height, cfg.width, 3), np.float32)
+            for dt in (np.arange(n_sub) + 0.5) / n_sub * cfg.exposure_s - cfg.exposure_s / 2:
+                st.repose(st.t + float(dt))
+                acc += renderer.render(world.data)
+            st.repose(st.t)
+            yield (acc / n_sub + 0.5).astype(np.uint8)
 
     out = scene_dir / "raw_videos" / job.file_name
     write_gopro_mp4(

@@ -8,8 +8,8 @@ until they open (the attachment), then physics takes it again.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -91,6 +91,9 @@ class FrameState:
     T_world_cam: list[FloatArray]  # per gripper
     width: list[float]
     objects: dict[str, FloatArray]
+    # Poses the world's kinematic parts (grippers, held objects) at another time t (s), e.g. a
+    # sub-frame inside the exposure for motion blur; call it with ``t`` again to restore the frame.
+    repose: Callable[[float], None] = field(default=lambda t: None, repr=False)
 
 
 def rollout(
@@ -109,9 +112,13 @@ def rollout(
     held: dict[str, tuple[Attachment, FloatArray]] = {}
     T_tcp_cam = se3.inv(T_cam_tcp)
 
-    def pose_all(t: float) -> None:
+    def pose_all(t: float, grasp_events: bool = True) -> None:
         for i, tr in enumerate(trajectories):
             world.set_gripper(i, tr.T_world_tcp(t) @ T_tcp_cam, float(tr.width_at(t)))
+        if not grasp_events:  # a sub-frame inside the exposure: move what is held, change no grasp
+            for a, T_tcp_obj in held.values():
+                world.set_object(a.obj, trajectories[a.gripper].T_world_tcp(t) @ T_tcp_obj)
+            return
         for a in attachments:
             if a.t_on <= t < a.t_off:
                 if a.obj not in held:
@@ -122,6 +129,11 @@ def rollout(
                 del held[a.obj]
 
     m, d = world.model, world.data
+
+    def repose(t: float) -> None:
+        pose_all(t, grasp_events=False)
+        mujoco.mj_forward(m, d)
+
     for t_frame in frame_times:
         while d.time + world.dt <= t_frame:
             pose_all(float(d.time))
@@ -133,4 +145,5 @@ def rollout(
             T_world_cam=[tr.T_world_tcp(t_frame) @ T_tcp_cam for tr in trajectories],
             width=[float(tr.width_at(t_frame)) for tr in trajectories],
             objects={n: world.object_pose(n) for n in world.task.object_names},
+            repose=repose,
         )
