@@ -169,3 +169,21 @@ def test_motion_blur_only_where_the_image_moves() -> None:
     assert np.all(n[frames < 0.95] == 1)
     assert np.all(n[frames > 1.05] >= 3)  # 3 rad/s * 8.3 ms * 189 px = 4.7 px of blur
     assert np.all(blur_subframes(traj, frames, 0.0, 189.0) == 1)
+
+
+def test_same_seed_same_bytes(tmp_path, make_tiny_config) -> None:
+    """Deterministic by default: one recording rendered twice gives byte-identical MP4 and ground truth."""
+    import hashlib
+
+    from umi_ops.sim.session import render_video, schedule
+
+    cfg = make_tiny_config(tmp_path, mapping_s=1.0)
+    job = schedule(cfg)[0]
+    digests = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        (out / "raw_videos").mkdir(parents=True)
+        render_video(cfg, job, out)
+        digests.append([hashlib.sha256(p.read_bytes()).hexdigest() for p in
+                        (out / "raw_videos" / job.file_name, out / "ground_truth" / "GH010001.parquet")])
+    assert digests[0] == digests[1]
