@@ -1,16 +1,22 @@
 """Dagster definitions: scenes as dynamic partitions, one thin asset per stage.
 
-Loaded by ``workspace.yaml`` (``dagster dev``) and by the tests.
+Loaded by ``workspace.yaml`` (``dagster dev``), by ``umi run`` and by the tests.
 """
-
-from __future__ import annotations
 
 from dagster import Definitions
 
-from pipelines.assets.ingest import raw_videos
-from pipelines.partitions import scenes_partitions
+from pipelines.assets.catalog import episode_catalog
+from pipelines.assets.ingest import raw_videos, video_timestamps
+from pipelines.checks import CHECKS
+from pipelines.io import ParquetIOManager
+from pipelines.jobs import catalog_job, scene_job
 from pipelines.resources import UmiData
+from pipelines.sensors import catalog_after_scene_run, scene_folder_sensor
 
-defs = Definitions(assets=[raw_videos], resources={"umi": UmiData()})
-
-__all__ = ["defs", "scenes_partitions"]
+defs = Definitions(
+    assets=[raw_videos, video_timestamps, episode_catalog],
+    asset_checks=CHECKS,
+    jobs=[scene_job, catalog_job],
+    sensors=[scene_folder_sensor, catalog_after_scene_run],
+    resources={"umi": UmiData(), "parquet_io": ParquetIOManager()},
+)

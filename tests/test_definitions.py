@@ -9,6 +9,7 @@ from dagster import DagsterInstance, materialize
 
 from pipelines.assets.ingest import raw_videos
 from pipelines.definitions import defs
+from pipelines.io import ParquetIOManager
 from pipelines.resources import UmiData
 
 
@@ -24,7 +25,7 @@ def test_raw_videos_registry(tiny_session) -> None:
     with DagsterInstance.ephemeral() as instance:
         instance.add_dynamic_partitions("scenes", [scene])
         result = materialize([raw_videos], instance=instance, partition_key=scene,
-                             resources={"umi": UmiData(root=str(root))})
+                             resources={"umi": UmiData(root=str(root)), "parquet_io": ParquetIOManager(root=str(root))})
         assert result.success
     t = pq.read_table(root / "artifacts" / "raw_videos" / f"{scene}.parquet").to_pydict()
     assert dict(zip(t["file_name"], t["sha256"], strict=True)) == before

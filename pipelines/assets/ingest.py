@@ -1,34 +1,66 @@
-"""Ingest assets: ``raw_videos`` (the file registry of a scene)."""
+"""Ingest assets: ``raw_videos`` (file registry) and ``video_timestamps`` (videos, frames, imu)."""
 
-import os
-import tempfile
+from collections import Counter
 
-import pyarrow.parquet as pq
-from dagster import AssetExecutionContext, MaterializeResult, MetadataValue, asset
+import pyarrow as pa
+from dagster import AssetExecutionContext, MetadataValue, Output, asset
 
+from pipelines.metadata import markdown_counts, table_metadata
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
 from umi_ops.ingest.registry import scan_raw_videos
 
 
-@asset(partitions_def=scenes_partitions, group_name="ingest")
-def raw_videos(context: AssetExecutionContext, umi: UmiData) -> MaterializeResult:
+@asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io")
+def raw_videos(context: AssetExecutionContext, umi: UmiData) -> Output[pa.Table]:
     """File registry of one scene's raw videos: path, size, sha256, mtime (inputs are read-only)."""
     scene = context.partition_key
     table = scan_raw_videos(umi.scene_dir(scene))
-    out = umi.artifact_path("raw_videos", scene)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
-    os.close(fd)
-    pq.write_table(table, tmp)
-    os.replace(tmp, out)
     n_err = sum(e is not None for e in table.column("error").to_pylist())
     context.log.info(f"{scene}: {table.num_rows} video files, {n_err} unreadable")
-    return MaterializeResult(
+    return Output(table, metadata={
+        **table_metadata("raw_videos", table),
+        "dagster/row_count": table.num_rows,
+        "unreadable": n_err,
+        "total_bytes": int(sum(table.column("size_bytes").to_pylist())),
+    })
+
+
+@asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io")
+def video_timestamps(
+    context: AssetExecutionContext, umi: UmiData, raw_videos: pa.Table
+) -> Output[dict[str, pa.Table]]:
+    """Per video: camera serial/model, frame times, IMU in the camera frame, role, gripper, pairing."""
+    from umi_ops.ingest.roles import load_manifest
+    from umi_ops.ingest.videos import ingest_scene
+
+    scene = context.partition_key
+    scene_dir = umi.scene_dir(scene)
+    step = max(1, raw_videos.num_rows // 10)
+
+    def progress(done: int, total: int) -> None:
+        if done == total or done % step == 0:
+            context.log.info(f"{scene}: {done}/{total} videos read")
+
+    result = ingest_scene(scene_dir, raw_videos, manifest=load_manifest(scene_dir), progress=progress)
+    videos = result.videos
+    roles = Counter(zip(videos.column("role").to_pylist(), videos.column("status").to_pylist(), strict=True))
+    for row in videos.to_pylist():
+        if row["status"] != "ok":
+            context.log.warning(f"{row['file_name']}: {row['status']}: {row['error']}")
+    summary = markdown_counts(
+        f"scene {scene}: {videos.num_rows} videos",
+        [(str(r), s, str(n)) for (r, s), n in sorted(roles.items(), key=lambda kv: (str(kv[0][0]), kv[0][1]))],
+        ("role", "status", "videos"),
+    )
+    return Output(
+        {"videos": videos, "frames": result.frames, "imu": result.imu},
         metadata={
-            "path": MetadataValue.path(str(out)),
-            "dagster/row_count": table.num_rows,
-            "unreadable": n_err,
-            "total_bytes": int(sum(table.column("size_bytes").to_pylist())),
-        }
+            **table_metadata("videos", videos),
+            **table_metadata("frames", result.frames),
+            **table_metadata("imu", result.imu),
+            "dagster/row_count": videos.num_rows,
+            "summary": summary,
+            "errors": MetadataValue.int(sum(s != "ok" for s in videos.column("status").to_pylist())),
+        },
     )

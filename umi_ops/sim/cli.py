@@ -9,11 +9,6 @@ from pathlib import Path
 
 import typer
 
-
-def default_data_root() -> Path:
-    return Path(os.environ.get("UMI_DATA", "umi_data"))
-
-
 _SHEET_OPTION = typer.Option(
     None, "--contact-sheet", help="Where to write the PNG contact sheet (default: <scene>/contact_sheet.png)."
 )
@@ -45,7 +40,7 @@ def main(
         cfg = SynthConfig(
             task=task, scene=scene, demos=demos, seed=seed, grippers=grippers, width=width, height=height,
             fps=Fraction(fps), mirrors=mirrors, workers=workers, overwrite=overwrite,
-            data_root=data_root or default_data_root(),
+            data_root=data_root or Path(os.environ.get("UMI_DATA", "umi_data")),
         )
     except (SynthError, ValueError, ZeroDivisionError) as e:
         typer.echo(f"error: {e}", err=True)

@@ -510,6 +510,9 @@ def _write_side_files(cfg: SynthConfig, scene_dir: Path, videos: list[dict[str, 
         "videos": videos,
     }
     write_text_atomic(scene_dir / "ground_truth" / "session.json", json.dumps(manifest, indent=2, default=_json) + "\n")
+    from umi_ops.scenes import MARKER
+
+    (scene_dir / MARKER).write_text("written by umi synth: the scene folder is complete\n")
 
 
 def gripper_masks(cfg: SynthConfig, gm: GripperModel, mirror: np.ndarray) -> dict[str, np.ndarray]:

@@ -1,0 +1,65 @@
+"""The ``umi`` console command: umi_ops' commands plus those that run Dagster (``umi run``).
+
+Dagster is imported only when such a command runs, so ``umi synth`` and ``umi sql`` start fast.
+"""
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from umi_ops.cli import app, data_root
+
+
+@app.command("run")
+def run(
+    scene: Annotated[str | None, typer.Argument(help="Scene folder name under $UMI_DATA/sessions/.")] = None,
+    all_scenes: Annotated[bool, typer.Option("--all", help="Every complete scene.")] = False,
+    root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+) -> None:
+    """Materialize every per-scene asset of SCENE through Dagster, then rebuild the catalog."""
+    import os
+
+    from umi_ops.catalog import format_table, query
+    from umi_ops.scenes import is_complete, list_scenes, look
+
+    r = data_root(root)
+    os.environ["UMI_DATA"] = str(r.resolve())
+    if all_scenes == (scene is not None):
+        typer.echo("error: give one SCENE or --all", err=True)
+        raise typer.Exit(2)
+    if all_scenes:
+        scenes = []
+        for s in list_scenes(r):
+            ok, why = is_complete(look(r, s), None, 0.0, settle_s=float("inf"))
+            (scenes.append(s) if ok else typer.echo(f"skip {s}: {why}", err=True))
+    else:
+        assert scene is not None
+        if not (r / "sessions" / scene / "raw_videos").is_dir():
+            typer.echo(f"error: {r / 'sessions' / scene / 'raw_videos'} does not exist", err=True)
+            raise typer.Exit(2)
+        scenes = [scene]
+    from pipelines.run import instance_for, materialize_scene
+
+    instance = instance_for(r)
+    failed = 0
+    for s in scenes:
+        typer.echo(f"materializing {s} ...", err=True)
+        res = materialize_scene(s, instance)
+        failed += not res.success
+        status = "ok" if res.success else f"FAILED ({', '.join(res.failed_steps)})"
+        checks = f"; failed checks: {', '.join(res.failed_checks)}" if res.failed_checks else ""
+        typer.echo(f"{s}: {status}{checks} (run {res.run_id})")
+        if res.success:
+            cols, rows = query(r, "SELECT role, status, count(*) AS videos, round(sum(duration_s), 1) AS seconds "
+                                  f"FROM videos WHERE scene = '{s}' GROUP BY ALL ORDER BY ALL")
+            typer.echo(format_table(cols, rows))
+    raise typer.Exit(1 if failed else 0)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

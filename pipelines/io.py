@@ -1,0 +1,28 @@
+"""Parquet IO manager for ``pyarrow.Table`` outputs (or dicts of named tables), keyed by scene."""
+
+from pathlib import Path
+
+import pyarrow as pa
+from dagster import ConfigurableIOManager, InputContext, OutputContext
+
+from umi_ops.artifacts import read_artifact, write_artifact
+
+
+class ParquetIOManager(ConfigurableIOManager):  # type: ignore[misc]
+    """``$UMI_DATA/artifacts/<asset>/<scene>.parquet``, or ``<asset>/<scene>/<table>.parquet``."""
+
+    root: str = ""
+
+    def _root(self) -> Path:
+        import os
+
+        return Path(self.root or os.environ.get("UMI_DATA", "umi_data"))
+
+    def handle_output(self, context: OutputContext, obj: pa.Table | dict[str, pa.Table]) -> None:
+        asset = context.asset_key.to_python_identifier()
+        paths = write_artifact(self._root(), asset, context.partition_key, obj)
+        context.add_output_metadata({"paths": [str(p) for p in paths]})
+
+    def load_input(self, context: InputContext) -> pa.Table | dict[str, pa.Table]:
+        asset = context.asset_key.to_python_identifier()
+        return read_artifact(self._root(), asset, context.partition_key)

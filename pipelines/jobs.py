@@ -1,0 +1,12 @@
+"""Jobs: every per-scene asset of one partition; the catalog rebuild."""
+
+from dagster import AssetSelection, define_asset_job
+
+scene_job = define_asset_job(
+    "scene_job",
+    selection=AssetSelection.groups("ingest"),
+    description="Materialize every per-scene asset of one scene.",
+)
+catalog_job = define_asset_job(
+    "catalog_job", selection=AssetSelection.groups("catalog"), description="Rebuild $UMI_DATA/catalog.duckdb."
+)

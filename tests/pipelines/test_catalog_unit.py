@@ -1,0 +1,33 @@
+"""The DuckDB catalog over Parquet artifacts, and `umi sql` / `umi scenes` on it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow as pa
+from typer.testing import CliRunner
+
+from umi_ops.artifacts import write_artifact
+from umi_ops.catalog import build_catalog, query
+from umi_ops.cli import app
+
+
+def test_catalog_views_union_scenes(tmp_path: Path) -> None:
+    for scene, roles in (("a", ["mapping", "demo", "demo"]), ("b", ["mapping", "gripper_calibration"])):
+        videos = pa.table({"scene": [scene] * len(roles), "role": roles, "status": ["ok"] * len(roles),
+                           "duration_s": [1.0] * len(roles)})
+        write_artifact(tmp_path, "video_timestamps", scene, {"videos": videos})
+    info = build_catalog(tmp_path)
+    assert info.views["videos"] == 5 and "frames" not in info.views
+    cols, rows = query(tmp_path, "SELECT role, count(*) AS n FROM videos GROUP BY role ORDER BY role")
+    assert cols == ["role", "n"]
+    assert rows == [("demo", 2), ("gripper_calibration", 1), ("mapping", 2)]
+    r = CliRunner().invoke(app, ["sql", "SELECT count(*) AS n FROM videos", "--data-root", str(tmp_path)])
+    assert r.exit_code == 0 and "5" in r.output and "(1 row)" in r.output
+    bad = CliRunner().invoke(app, ["sql", "SELECT * FROM nope", "--data-root", str(tmp_path)])
+    assert bad.exit_code != 0 and "nope" in bad.output
+
+
+def test_sql_without_catalog_says_so(tmp_path: Path) -> None:
+    r = CliRunner().invoke(app, ["sql", "SELECT 1", "--data-root", str(tmp_path)])
+    assert r.exit_code != 0 and "no catalog yet" in r.output

@@ -1,0 +1,53 @@
+"""Atomic Parquet artifacts: ``<root>/artifacts/<asset>/<scene>.parquet`` or, for an asset
+made of several tables, ``<root>/artifacts/<asset>/<scene>/<table>.parquet``.
+
+Writes go to a temporary name in the same folder, then ``os.replace``: a reader never sees
+half a file and an interrupted run leaves the previous version intact. Files are written
+deterministically (no timestamps in the metadata), so the same table gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+
+def write_table_atomic(table: pa.Table, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp, compression="zstd")
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def artifact_path(root: Path, asset: str, scene: str, table: str | None = None) -> Path:
+    base = Path(root) / "artifacts" / asset
+    return base / scene / f"{table}.parquet" if table else base / f"{scene}.parquet"
+
+
+def write_artifact(root: Path, asset: str, scene: str, value: pa.Table | dict[str, pa.Table]) -> list[Path]:
+    """Write one table, or several named tables, for ``scene``; returns the paths written."""
+    if isinstance(value, pa.Table):
+        return [write_table_atomic(value, artifact_path(root, asset, scene))]
+    return [write_table_atomic(t, artifact_path(root, asset, scene, name)) for name, t in sorted(value.items())]
+
+
+def read_artifact(root: Path, asset: str, scene: str) -> pa.Table | dict[str, pa.Table]:
+    single = artifact_path(root, asset, scene)
+    if single.exists():
+        return pq.read_table(single)
+    folder = Path(root) / "artifacts" / asset / scene
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{single}: no artifact of asset {asset!r} for scene {scene!r}")
+    return {p.stem: pq.read_table(p) for p in sorted(folder.glob("*.parquet"))}

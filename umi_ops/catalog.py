@@ -1,0 +1,96 @@
+"""The DuckDB catalog: ``$UMI_DATA/catalog.duckdb`` holds views over every scene's Parquet
+artifacts (DESIGN.md section 5), so people query their data with SQL.
+
+The catalog holds no data of its own: views over ``read_parquet`` globs, rebuilt into a
+temporary file and renamed into place under a file lock (DuckDB allows one writer per
+file; parallel scene runs must not write it at once). Readers open it read-only.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import glob
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import duckdb
+
+# view name -> (asset, table file inside the asset's scene folder, or None for <scene>.parquet)
+VIEWS: dict[str, tuple[str, str | None]] = {
+    "raw_videos": ("raw_videos", None),
+    "videos": ("video_timestamps", "videos"),
+    "frames": ("video_timestamps", "frames"),
+    "imu": ("video_timestamps", "imu"),
+}
+
+
+@dataclass(frozen=True)
+class CatalogInfo:
+    path: Path
+    views: dict[str, int]  # view -> row count
+
+
+def _glob(root: Path, asset: str, table: str | None) -> str:
+    base = (root / "artifacts" / asset).resolve()
+    return str(base / "*" / f"{table}.parquet") if table else str(base / "*.parquet")
+
+
+def build_catalog(root: Path) -> CatalogInfo:
+    """(Re)build the catalog's views over the artifacts that exist under ``root``."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / "catalog.duckdb"
+    with open(root / ".catalog.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        fd, tmp = tempfile.mkstemp(prefix=".catalog.", suffix=".duckdb", dir=root)
+        os.close(fd)
+        os.unlink(tmp)  # DuckDB creates the file itself
+        counts: dict[str, int] = {}
+        try:
+            con = duckdb.connect(tmp)
+            for view, (asset, table) in VIEWS.items():
+                pattern = _glob(root, asset, table)
+                if not glob.glob(pattern):  # no scene has this table yet
+                    continue
+                con.execute(
+                    f"CREATE VIEW {view} AS SELECT * FROM read_parquet('{pattern}', union_by_name = true)"
+                )
+                row = con.execute(f"SELECT count(*) FROM {view}").fetchone()
+                counts[view] = int(row[0]) if row else 0
+            con.close()
+            os.replace(tmp, final)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            Path(tmp + ".wal").unlink(missing_ok=True)
+            raise
+    return CatalogInfo(path=final, views=counts)
+
+
+def query(root: Path, sql: str) -> tuple[list[str], list[tuple[object, ...]]]:
+    """Run ``sql`` against the catalog (read-only); returns column names and rows."""
+    path = Path(root) / "catalog.duckdb"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no catalog yet; run `umi run SCENE` first")
+    con = duckdb.connect(str(path), read_only=True)
+    try:
+        cur = con.execute(sql)
+        cols = [d[0] for d in cur.description or []]
+        return cols, [tuple(r) for r in cur.fetchall()]
+    finally:
+        con.close()
+
+
+def format_table(cols: Sequence[str], rows: Sequence[Sequence[object]], max_rows: int = 200) -> str:
+    """A plain-text table for the terminal."""
+    shown = [["" if v is None else str(v) for v in r] for r in rows[:max_rows]]
+    widths = [max([len(c)] + [len(r[i]) for r in shown]) for i, c in enumerate(cols)]
+    line = "  ".join(c.ljust(w) for c, w in zip(cols, widths, strict=True))
+    out = [line, "  ".join("-" * w for w in widths)]
+    out += ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)) for r in shown]
+    if len(rows) > max_rows:
+        out.append(f"... {len(rows) - max_rows} more rows")
+    out.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''})")
+    return "\n".join(out)
