@@ -32,6 +32,8 @@ $(STAMP): pyproject.toml
 
 demo: setup
 	$(BIN)/umi synth --task cup_arrangement --scene demo_cup --demos 8 --seed 0 --overwrite
+	$(BIN)/umi run demo_cup
+	$(BIN)/umi sql "SELECT role, count(*) AS videos FROM videos WHERE scene = 'demo_cup' GROUP BY role ORDER BY role"
 
 test: setup lint
 	$(BIN)/python -m pytest -q

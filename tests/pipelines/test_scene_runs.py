@@ -1,0 +1,71 @@
+"""Scenes through Dagster end to end: `umi run`, the catalog, incremental partitions, determinism."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from pipelines.cli import app
+from umi_ops.catalog import query
+
+
+def _digests(root: Path, scene: str) -> dict[str, str]:
+    files = sorted((root / "artifacts").glob(f"*/{scene}.parquet")) + sorted((root / "artifacts").glob(f"*/{scene}/*.parquet"))
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+
+@pytest.fixture()
+def data_root(tmp_path: Path, tiny_session, monkeypatch: pytest.MonkeyPatch) -> Path:
+    root = tmp_path / "umi_data"
+    shutil.copytree(tiny_session.scene_dir, root / "sessions" / "first")
+    monkeypatch.setenv("UMI_DATA", str(root))
+    monkeypatch.setenv("DAGSTER_HOME", str(tmp_path / "dagster_home"))
+    return root
+
+
+def test_umi_run_scene_then_sql(data_root: Path) -> None:
+    runner = CliRunner()
+    r = runner.invoke(app, ["run", "first"])
+    assert r.exit_code == 0, r.output
+    assert "first: ok" in r.output
+    _, rows = query(data_root, "SELECT role, count(*) FROM videos GROUP BY role ORDER BY role")
+    assert rows == [("demo", 1), ("gripper_calibration", 1), ("mapping", 1)]
+    _, n_imu = query(data_root, "SELECT count(*) FROM imu")
+    assert n_imu[0][0] > 1000
+    s = runner.invoke(app, ["sql", "SELECT role, count(*) AS n FROM videos GROUP BY role ORDER BY role"])
+    assert s.exit_code == 0 and "gripper_calibration" in s.output
+    sc = runner.invoke(app, ["scenes"])
+    assert sc.exit_code == 0 and "first" in sc.output and "ingested" in sc.output
+
+
+def test_second_scene_is_incremental_and_reruns_are_identical(data_root: Path) -> None:
+    from dagster import DagsterEventType
+
+    from pipelines.run import instance_for, materialize_scene
+
+    instance = instance_for(data_root)
+    assert materialize_scene("first", instance).success
+    before = _digests(data_root, "first")
+    assert before
+    shutil.copytree(data_root / "sessions" / "first", data_root / "sessions" / "second")
+    run2 = materialize_scene("second", instance)
+    assert run2.success
+    # Only the new partition was materialized by the second scene run.
+    events = instance.get_records_for_run(run2.run_id, of_type=DagsterEventType.ASSET_MATERIALIZATION).records
+    parts = {e.event_log_entry.dagster_event.partition for e in events}
+    assert parts == {"second"}
+    assert _digests(data_root, "first") == before  # untouched
+    # Re-materializing an unchanged scene gives identical Parquet content.
+    assert materialize_scene("first", instance).success
+    assert _digests(data_root, "first") == before
+    _, rows = query(data_root, "SELECT scene, count(*) FROM videos GROUP BY scene ORDER BY scene")
+    assert rows == [("first", 3), ("second", 3)]
+
+
+def test_umi_run_unknown_scene(data_root: Path) -> None:
+    r = CliRunner().invoke(app, ["run", "nope"])
+    assert r.exit_code != 0 and "does not exist" in r.output
