@@ -36,10 +36,13 @@ Rules (:func:`assign_roles`), applied to the videos whose status is ``ok``:
    bimanual demos), (b) shows no gripper actuation (finger-tag distance range under 10% of
    the serial's calibration range, or of the video's own open distance when the serial has
    no calibration; a video whose finger tags are never measured passes), and (c) sees the
-   table tag in at least 20% of the sampled frames. The UMI protocol records the mapping scan
-   first; it need not be the longest video. Motion is reported in the reason but not used:
-   a slow scan is the protocol, yet short virtual scans are fast. A serial without such a
-   video has no mapping video.
+   table tag (the world frame of the map) in at least 5% of the sampled frames and at least
+   2 of them. The UMI protocol records the mapping scan first; it need not be the longest
+   video. Two cues that the protocol suggests are deliberately weak here: the table tag's
+   visible fraction (in 160x120 virtual sessions the tag is a few pixels wide and found in
+   only 10-40% of a mapping scan's frames, as often as in a demo) and motion (reported in
+   the reason, not used: short virtual scans turn faster than demos). A serial without such
+   a video has no mapping video.
 4. **Demo**: every other video.
 5. **Bimanual pairing.** Demos of different cameras whose ``[start_t_ns, end_t_ns]`` overlap
    (clocks are synced to 1/60 s; a tolerance of 0.1 s is allowed) form one demonstration:
@@ -116,7 +119,8 @@ CALIB_MIN_CYCLES = 3
 CALIB_MIN_RELATIVE_RANGE = 0.3
 CALIB_STILL_RAD_S = 0.15
 MAPPING_MAX_ACTUATION = 0.1
-MAPPING_MIN_TABLE_FRACTION = 0.2
+MAPPING_MIN_TABLE_FRACTION = 0.05
+MAPPING_MIN_TABLE_FRAMES = 2
 PAIR_TOLERANCE_NS = 100_000_000
 
 
@@ -146,6 +150,9 @@ class TagSampler:
             raise ValueError(f"unknown ArUco dictionary {name!r} (expected a cv2.aruco name such as DICT_4X4_50)")
         self.dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
         self.detector = cv2.aruco.ArucoDetector(self.dictionary, cv2.aruco.DetectorParameters())
+        small = cv2.aruco.DetectorParameters()
+        small.polygonalApproxAccuracyRate = 0.05  # enlarged tiny tags have soft, rounded corners
+        self.small_detector = cv2.aruco.ArucoDetector(self.dictionary, small)
         self.ids = tuple(sorted({i for pair in tags.finger_tag_ids for i in pair} | {tags.table_tag_id}))
         c = self._CELL
         s = 6 * c
@@ -191,7 +198,8 @@ class TagSampler:
         image = gray
         if scale > 1:
             image = np.asarray(cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC), np.uint8)
-        corners, ids, rejected = self.detector.detectMarkers(image)
+        detector = self.detector if scale == 1 else self.small_detector
+        corners, ids, rejected = detector.detectMarkers(image)
         found: dict[int, tuple[float, float, float]] = {}  # id -> (x, y, score)
         if ids is not None:
             for quad, tag_id in zip(corners, ids.ravel(), strict=True):
@@ -560,8 +568,8 @@ def assign_roles(
             if rng is not None and ref is not None and ref > 0 and rng >= MAPPING_MAX_ACTUATION * ref:
                 why[i] = f"gripper actuates ({rng:.1f} px of {ref:.1f} px)"
                 continue
-            if f.table_fraction < MAPPING_MIN_TABLE_FRACTION:
-                why[i] = f"table tag in only {f.table_fraction:.0%} of sampled frames"
+            if f.table_fraction < MAPPING_MIN_TABLE_FRACTION or f.table_frames < MAPPING_MIN_TABLE_FRAMES:
+                why[i] = f"table tag in only {f.table_frames} of {f.n_sampled} sampled frames"
                 continue
             best = i
             break
