@@ -70,25 +70,29 @@ def copy_scene() -> Callable[[Path, Path], Path]:
 
 @pytest.fixture(scope="session")
 def write_clip() -> Callable[..., Path]:
-    """``write_clip(path, serial=..., start_time_ns=..., n_frames=60, telemetry=True)``: a small
-    160x120 29.97 fps GoPro-style (or, with ``telemetry=False``, phone-style) recording of a
-    camera lying still (gravity on the camera's y axis, 200 Hz IMU)."""
+    """``write_clip(path, serial=..., start_time_ns=..., n_frames=60, telemetry=True, frames=None)``:
+    a small 160x120 29.97 fps GoPro-style (with ``telemetry=False`` phone-style) recording of
+    ``frames`` (RGB arrays; moving stripes by default) and a still camera's IMU (gravity on y,
+    200 Hz). With ``frames`` given, ``n_frames`` must be their number."""
 
-    def write(path: Path, *, serial: str, start_time_ns: int, n_frames: int = 60, telemetry: bool = True) -> Path:
+    def write(
+        path: Path, *, serial: str, start_time_ns: int, n_frames: int = 60, telemetry: bool = True,
+        frames: Any = None,
+    ) -> Path:
         end_ns = n_frames * 1001 * 1_000_000_000 // 30000
         t = np.arange(0, end_ns, 5_000_000, dtype=np.int64)
         rng = np.random.default_rng(0)
         accl = ImuSeries(t, np.array([0.0, 9.81, 0.0]) + rng.normal(0, 0.02, (len(t), 3)))
         gyro = ImuSeries(t, rng.normal(0, 0.005, (len(t), 3)))
 
-        def frames() -> Any:
+        def stripes() -> Any:
             for i in range(n_frames):
                 a = np.full((120, 160, 3), 90, np.uint8)
                 a[:, : (i * 3) % 160 + 1] = 160
                 yield a
 
         return write_gopro_mp4(
-            path, frames(), fps=FPS, width=160, height=120, accl=accl, gyro=gyro, serial=serial,
+            path, stripes() if frames is None else frames, fps=FPS, width=160, height=120, accl=accl, gyro=gyro, serial=serial,
             start_time_ns=start_time_ns, telemetry=telemetry,
         )
 
