@@ -62,7 +62,9 @@ Manifest (:func:`load_manifest`): ``<scene_dir>/manifest.yaml`` overrides the gu
 
 Keys are file names of ``raw_videos/``; each entry may give ``role`` (one of :data:`ROLES`)
 and/or ``gripper_id`` (int >= 0, or null for unknown). An overridden value says "manifest"
-in ``role_reason``. A serial with a manifest mapping video gets no guessed one.
+in ``role_reason``. A serial with a manifest mapping video gets no guessed one. The manifest
+applies to usable videos only (it cannot make a broken file ``ok``); entries naming files
+that are not in the scene are ignored. Unknown keys or values raise :class:`ManifestError`.
 """
 
 from __future__ import annotations
@@ -93,6 +95,7 @@ __all__ = [
     "VideoFacts",
     "assign_roles",
     "content_features",
+    "dominant_pair",
     "finger_cycles",
     "load_manifest",
 ]
@@ -249,15 +252,7 @@ class ContentFeatures:
     @property
     def dominant_pair(self) -> int | None:
         """Index of the finger pair that is this video's own gripper, by the rule of the docstring."""
-        if not self.pair_frames or self.n_sampled == 0:
-            return None
-        order = sorted(range(len(self.pair_frames)), key=lambda i: (-self.pair_frames[i], i))
-        top = order[0]
-        n = self.pair_frames[top]
-        second = self.pair_frames[order[1]] if len(order) > 1 else 0
-        if n < max(2, GRIPPER_MIN_FRACTION * self.n_sampled) or n < 2 * second:
-            return None
-        return top
+        return dominant_pair(self.pair_frames, self.n_sampled)
 
     @property
     def cycles(self) -> int:
@@ -271,6 +266,20 @@ class ContentFeatures:
     def range_px(self) -> float | None:
         d = self.distance_px
         return float(np.percentile(d, 95) - np.percentile(d, 5)) if d.size else None
+
+
+def dominant_pair(pair_frames: Sequence[int], n_sampled: int) -> int | None:
+    """The finger pair seen in the most sampled frames, if in >= 20% of them (and >= 2) and in at
+    least twice as many as any other pair; else None."""
+    if not pair_frames or n_sampled == 0:
+        return None
+    order = sorted(range(len(pair_frames)), key=lambda i: (-pair_frames[i], i))
+    top = order[0]
+    n = pair_frames[top]
+    second = pair_frames[order[1]] if len(order) > 1 else 0
+    if n < max(2, GRIPPER_MIN_FRACTION * n_sampled) or n < 2 * second:
+        return None
+    return top
 
 
 def finger_cycles(distance_px: npt.NDArray[np.float64]) -> int:
@@ -343,22 +352,18 @@ def content_features(
                 if a in seen and b in seen:
                     (xa, ya), (xb, yb) = seen[a], seen[b]
                     distances[k].append(math.hypot(xa - xb, ya - yb))
-    feats = ContentFeatures(
+    own = dominant_pair(pair_frames, n_sampled)
+    return ContentFeatures(
         n_sampled=n_sampled,
         sample_step=step,
         table_frames=table_frames,
         pair_frames=tuple(pair_frames),
-        distance_px=np.zeros(0),
+        distance_px=np.asarray(distances[own] if own is not None else [], dtype=np.float64),
         gyro_mean_rad_s=(
             float(np.linalg.norm(gyro_xyz, axis=1).mean()) if gyro_xyz is not None and len(gyro_xyz) else None
         ),
         duration_s=duration_s,
         n_decoded=n_decoded,
-    )
-    own = feats.dominant_pair
-    d = np.asarray(distances[own] if own is not None else [], dtype=np.float64)
-    return ContentFeatures(
-        n_sampled, step, table_frames, tuple(pair_frames), d, feats.gyro_mean_rad_s, duration_s, n_decoded
     )
 
 

@@ -269,6 +269,9 @@ def _decode_features(v: _Video, path: Path, sampler: TagSampler, tags: TagConfig
         v.fail(f"{path}: video data cannot be decoded ({type(e).__name__}: {e})")
         return
     f = v.features
+    if f.n_decoded == 0:
+        v.fail(f"{path}: no video frame could be decoded")
+        return
     if f.n_decoded < int(v.row["n_frames"]):
         note = f"decoded {f.n_decoded} of {v.row['n_frames']} frames"
         v.row["warnings"] = f"{v.row['warnings']}; {note}" if v.row["warnings"] else note
