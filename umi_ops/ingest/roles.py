@@ -49,7 +49,8 @@ Rules (:func:`assign_roles`), applied to the videos whose status is ``ok``:
    candidate pairs are joined greedily, largest overlap first, at most one video per camera
    per demonstration; ``pair_id`` = ``f"{scene}/pair{k:03d}"`` numbered by start time. The
    gripper with the smaller gripper id is ``gripper_side`` "left" (UMI's tags 0/1 are the left
-   gripper), the other "right". In a scene with two or more cameras a demo that pairs with
+   gripper), the other "right". Cameras are the distinct serials of the scene's ``ok`` videos
+   (videos without a serial count as one camera). In a scene with two or more a demo that pairs with
    nothing gets status ``rejected`` ("no overlapping video from the other camera"); in a
    one-camera scene demos are single-gripper (``pair_id`` null, status ok).
 

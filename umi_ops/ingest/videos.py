@@ -248,7 +248,8 @@ def _check_serial_overlaps(videos: list[_Video]) -> None:
             if others:
                 v.fail(
                     f"{v.row['path']}: camera serial {serial} also records {', '.join(others)} at the same "
-                    "time, which one camera cannot do: two cameras report the same serial"
+                    "time, which one camera cannot do: two cameras report the same serial (or one "
+                    "recording is in the scene twice, re-encoded)"
                 )
 
 
