@@ -50,8 +50,13 @@ def test_real_file_ok(shared_gopro: Path, ingest: Any, tmp_path: Path, name: str
 
 
 def test_real_files_from_different_years_in_one_scene(shared_gopro: Path, ingest: Any, tmp_path: Path) -> None:
+    """Three cameras from 2017 and 2019 in one scene: no clock majority, so none is singled out."""
     res: IngestResult = ingest(_scene(shared_gopro, sorted(REAL), tmp_path / "mixed"))
     rows = {r["file_name"]: r for r in res.videos.to_pylist()}
-    assert rows["hero7_e27b702.mp4"]["status"] == "ok"  # 2019-05: the median start
-    for name in ("karma.mp4", "max-heromode.mp4"):  # 2017-04 and 2019-11
-        assert rows[name]["status"] == "error" and "days from the scene's median start" in rows[name]["error"]
+    # Not an error: three unrelated cameras. Their demos pair with nothing, which a scene of
+    # several cameras reports as rejected (kept, with frames and IMU), never as a clock fault.
+    assert {r["status"] for r in rows.values()} <= {"ok", "rejected"}
+    assert not any("days from the scene" in (r["error"] or "") for r in rows.values())
+    assert all("clocks not compared" in (r["warnings"] or "") for r in rows.values())
+    assert rows["karma.mp4"]["camera_serial"] is None and rows["karma.mp4"]["camera_model"]
+    assert res.frames.num_rows == sum(r["n_frames"] for r in rows.values())

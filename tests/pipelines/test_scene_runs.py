@@ -69,3 +69,29 @@ def test_second_scene_is_incremental_and_reruns_are_identical(data_root: Path) -
 def test_umi_run_unknown_scene(data_root: Path) -> None:
     r = CliRunner().invoke(app, ["run", "nope"])
     assert r.exit_code != 0 and "does not exist" in r.output
+
+
+def test_bad_files_are_rows_and_checks_report(data_root: Path) -> None:
+    """Through Dagster: bad files become rows with reasons, the run goes on, checks say what is wrong."""
+    from pipelines.run import instance_for, materialize_scene
+
+    raw = data_root / "sessions" / "first" / "raw_videos"
+    before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in raw.iterdir()}
+    bad = data_root / "sessions" / "bad" / "raw_videos"
+    bad.mkdir(parents=True)
+    for name in ("GH010002.MP4", "GH010003.MP4"):  # calibration and demo, no mapping video
+        shutil.copy(raw / name, bad / name)
+    shutil.copy(raw / "GH010003.MP4", bad / "COPY_OF_DEMO.MP4")
+    (bad / "EMPTY.MP4").write_bytes(b"")
+    (bad / "NOTES.MP4").write_text("not a video")
+    run = materialize_scene("bad", instance_for(data_root))
+    assert run.success, run.failed_steps
+    assert run.failed_checks == ["scene_is_usable"]  # no mapping video
+    _, rows = query(data_root, "SELECT file_name, status, error FROM videos WHERE scene = 'bad' ORDER BY file_name")
+    got = {f: (s, e) for f, s, e in rows}
+    # Same bytes under two names: the later name is the duplicate and names the original.
+    assert got["COPY_OF_DEMO.MP4"] == ("ok", None)
+    assert got["GH010003.MP4"][0] == "duplicate" and "COPY_OF_DEMO.MP4" in got["GH010003.MP4"][1]
+    assert got["EMPTY.MP4"][0] == "error" and "EMPTY.MP4" in got["EMPTY.MP4"][1]
+    assert got["NOTES.MP4"][0] == "error" and "NOTES.MP4" in got["NOTES.MP4"][1]
+    assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in raw.iterdir()} == before

@@ -216,10 +216,27 @@ def _read_facts(v: _Video, path: Path) -> None:
 
 
 def _check_start_times(videos: list[_Video]) -> None:
+    """Flag videos whose clock is more than a day away from the scene's majority.
+
+    The reference is the largest group of starts that fit in one day; it must hold more than
+    half of the readable videos. Without such a majority (e.g. sample files from different
+    years) no clock is singled out: every video gets a warning instead.
+    """
     ok = [v for v in videos if v.ok]
     if not ok:
         return
-    median = int(np.median([v.row["start_t_ns"] for v in ok]))
+    starts = sorted(int(v.row["start_t_ns"]) for v in ok)
+    best_lo, best_n = 0, 0
+    for i, s0 in enumerate(starts):
+        n = int(np.searchsorted(starts, s0 + MAX_START_OFFSET_NS, side="right")) - i
+        if n > best_n:
+            best_lo, best_n = i, n
+    if 2 * best_n <= len(starts):
+        for v in ok:
+            note = "start times of this scene span more than a day with no majority; clocks not compared"
+            v.row["warnings"] = f"{v.row['warnings']}; {note}" if v.row["warnings"] else note
+        return
+    median = int(np.median(starts[best_lo : best_lo + best_n]))
     for v in ok:
         off = int(v.row["start_t_ns"]) - median
         if abs(off) > MAX_START_OFFSET_NS:
