@@ -18,6 +18,30 @@ def test_definitions_load() -> None:
     assert "raw_videos" in keys
 
 
+def test_workspace_loads_with_the_dagster_cli(tmp_path) -> None:
+    """What `dagster dev -w workspace.yaml` loads: the CLI validates the code location."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    dagster = Path(sys.executable).with_name("dagster")
+    env = {**os.environ, "DAGSTER_HOME": str(tmp_path)}
+    (tmp_path / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
+    out = subprocess.run([str(dagster), "definitions", "validate", "-w", str(repo / "workspace.yaml")],
+                         cwd=repo, env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "All code locations passed validation" in out.stderr + out.stdout
+
+
+def test_definitions_hold_jobs_sensors_and_checks() -> None:
+    assert {j.name for j in defs.resolve_all_job_defs()} >= {"scene_job", "catalog_job"}
+    assert {s.name for s in defs.sensors or []} == {"scene_folder_sensor", "catalog_after_scene_run"}
+    checks = {k.name for k in defs.resolve_asset_graph().asset_check_keys}
+    assert checks == {"raw_videos_readable", "videos_accounted_for", "scene_is_usable"}
+
+
 def test_raw_videos_registry(tiny_session) -> None:
     root = tiny_session.scene_dir.parent.parent
     scene = tiny_session.scene_dir.name

@@ -63,10 +63,10 @@ def look(root: Path, scene: str) -> SceneLook:
 def is_complete(now: SceneLook, previous_signature: str | None, seconds_since_previous: float,
                 settle_s: float = DEFAULT_SETTLE_S) -> tuple[bool, str]:
     """Whether ``now`` is a complete scene, given what an earlier look saw; and why (or why not)."""
-    if now.signature is None:
-        return False, "no files in raw_videos/ yet"
     if now.unfinished:
         return False, f"still being copied: {', '.join(now.unfinished[:3])}"
+    if now.signature is None:
+        return False, "no files in raw_videos/ yet"
     if now.marker:
         return True, f"marker {MARKER} present"
     if previous_signature == now.signature and seconds_since_previous >= settle_s:

@@ -95,3 +95,12 @@ def test_bad_files_are_rows_and_checks_report(data_root: Path) -> None:
     assert got["EMPTY.MP4"][0] == "error" and "EMPTY.MP4" in got["EMPTY.MP4"][1]
     assert got["NOTES.MP4"][0] == "error" and "NOTES.MP4" in got["NOTES.MP4"][1]
     assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in raw.iterdir()} == before
+
+
+def test_umi_run_all_skips_scenes_still_being_copied(data_root: Path) -> None:
+    copying = data_root / "sessions" / "copying" / "raw_videos"
+    copying.mkdir(parents=True)
+    (copying / ".GH010001.MP4.partial").write_bytes(b"half")
+    r = CliRunner().invoke(app, ["run", "--all"])
+    assert r.exit_code == 0, r.output
+    assert "skip copying: still being copied" in r.output and "first: ok" in r.output
