@@ -30,7 +30,7 @@ def test_workspace_loads_with_the_dagster_cli(tmp_path) -> None:
     env = {**os.environ, "DAGSTER_HOME": str(tmp_path)}
     (tmp_path / "dagster.yaml").write_text("telemetry:\n  enabled: false\n")
     out = subprocess.run([str(dagster), "definitions", "validate", "-w", str(repo / "workspace.yaml")],
-                         cwd=repo, env=env, capture_output=True, text=True, timeout=120)
+                         cwd=repo, env=env, capture_output=True, text=True, timeout=120, check=False)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "All code locations passed validation" in out.stderr + out.stdout
 
