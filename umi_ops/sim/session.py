@@ -183,9 +183,9 @@ def _calibration_motion(cfg: SynthConfig, rng: np.random.Generator) -> DenseTraj
     yaw, pitch = rng.uniform(-0.2, 0.2), rng.uniform(0.5, 0.8)
     kf = [Keyframe(p, yaw, pitch, 0.0, 0.078, hold=0.8)]
     for _ in range(cfg.calibration_cycles):
-        kf.append(Keyframe(p, yaw, pitch, 0.0, rng.uniform(0.0, 0.004), duration=rng.uniform(0.6, 0.9),
+        kf.append(Keyframe(p, yaw, pitch, 0.0, 0.0, duration=rng.uniform(0.6, 0.9),  # fully closed
                            hold=rng.uniform(0.1, 0.3)))
-        kf.append(Keyframe(p, yaw, pitch, 0.0, rng.uniform(0.077, 0.08), duration=rng.uniform(0.6, 0.9),
+        kf.append(Keyframe(p, yaw, pitch, 0.0, 0.08, duration=rng.uniform(0.6, 0.9),  # fully open
                            hold=rng.uniform(0.1, 0.3)))
     kf[-1] = Keyframe(p, yaw, pitch, 0.0, kf[-1].width, duration=kf[-1].duration, hold=0.8)
     return keyframe_motion(kf, rng)
