@@ -31,6 +31,22 @@ def write_table_atomic(table: pa.Table, path: Path) -> Path:
     return path
 
 
+def write_text_atomic(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
 def artifact_path(root: Path, asset: str, scene: str, table: str | None = None) -> Path:
     base = Path(root) / "artifacts" / asset
     return base / scene / f"{table}.parquet" if table else base / f"{scene}.parquet"

@@ -9,14 +9,12 @@ telemetry streams, and any warning. ``--imu-out`` writes the ``imu`` table as Pa
 from __future__ import annotations
 
 import datetime as _dt
-import os
-import tempfile
 from pathlib import Path
 from typing import Annotated
 
-import pyarrow.parquet as pq
 import typer
 
+from umi_ops.artifacts import write_table_atomic
 from umi_ops.gopro.reader import GoProError, GoProFile, ImuStream, imu_table, read_any
 
 __all__ = ["main"]
@@ -76,18 +74,6 @@ def _describe(g: GoProFile) -> list[str]:
     return lines
 
 
-def _write_parquet_atomic(table: object, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
-    try:
-        pq.write_table(table, tmp)  # type: ignore[arg-type]
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def main(
     file: Annotated[Path, typer.Argument(help="GoPro .MP4/.MOV, or a .raw/.gpmf file of GPMF payloads.")],
     imu_out: Annotated[
@@ -108,7 +94,7 @@ def main(
             typer.echo(line)
         if imu_out is not None:
             table = imu_table(g, video_id or file.stem)
-            _write_parquet_atomic(table, imu_out)
+            write_table_atomic(table, imu_out)
             typer.echo(f"wrote {table.num_rows} imu rows to {imu_out}")
     except GoProError as e:
         typer.echo(f"error: {e}", err=True)

@@ -32,10 +32,10 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from umi_ops import se3
-from umi_ops.camera.fisheye import UMI_HERO9_2_7K, FisheyeIntrinsics, write_text_atomic
+from umi_ops.artifacts import write_table_atomic, write_text_atomic
+from umi_ops.camera.fisheye import UMI_HERO9_2_7K, FisheyeIntrinsics
 from umi_ops.config import UmiHardware
 from umi_ops.sim.gripper import GripperModel
 from umi_ops.sim.imu import ImuNoise, simulate_imu
@@ -297,18 +297,6 @@ def ground_truth_table(states: list[Any], camera: int, start_time_ns: int, t0: f
     return pa.table(cols)
 
 
-def write_parquet_atomic(table: pa.Table, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
-    try:
-        pq.write_table(table, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any = None) -> dict[str, Any]:
     """Render one recording into ``scene_dir``: the MP4, its ground truth and its true IMU."""
     from umi_ops.gopro.writer import ImuSeries, write_gopro_mp4
@@ -355,7 +343,7 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
     )
     stem = Path(job.file_name).stem
     gt = ground_truth_table(states, job.camera, job.start_time_ns, job.t0, fps, T_cam_tcp, task.object_names)
-    write_parquet_atomic(gt, scene_dir / "ground_truth" / f"{stem}.parquet")
+    write_table_atomic(gt, scene_dir / "ground_truth" / f"{stem}.parquet")
     imu_gt = pa.table({
         "t_ns": job.start_time_ns + t_ns,
         **{f"a{a}_true": imu.accel_true[:, i] for i, a in enumerate("xyz")},
@@ -363,7 +351,7 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
         **{f"a{a}_bias": imu.accel_bias[:, i] for i, a in enumerate("xyz")},
         **{f"g{a}_bias": imu.gyro_bias[:, i] for i, a in enumerate("xyz")},
     })
-    write_parquet_atomic(imu_gt, scene_dir / "ground_truth" / f"{stem}_imu.parquet")
+    write_table_atomic(imu_gt, scene_dir / "ground_truth" / f"{stem}_imu.parquet")
     return {
         **asdict(job),
         "gripper_id": job.camera,
