@@ -42,7 +42,8 @@ def test_wrong_gripper_count_for_task(tmp_path) -> None:
     assert r.exit_code != 0 and "box_lift" in r.output and "2 gripper" in r.output
 
 
-def test_interrupted_synth_leaves_no_half_written_mp4(tmp_path, make_tiny_config) -> None:
+@pytest.mark.parametrize("workers", [1, 2])
+def test_interrupted_synth_leaves_no_half_written_mp4(tmp_path, make_tiny_config, workers: int) -> None:
     tiny_config = make_tiny_config
     from umi_ops.sim.session import synthesize
 
@@ -54,7 +55,7 @@ def test_interrupted_synth_leaves_no_half_written_mp4(tmp_path, make_tiny_config
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        synthesize(tiny_config(tmp_path, scene="cut", mapping_s=1.0), on_progress=stop)
+        synthesize(tiny_config(tmp_path, scene="cut", mapping_s=1.0, workers=workers), on_progress=stop)
     assert calls["n"] >= 40
     assert not (tmp_path / "sessions" / "cut").exists()
     assert list(tmp_path.rglob("*.MP4")) == [] and list(tmp_path.rglob("*.partial")) == []

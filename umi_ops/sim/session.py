@@ -444,9 +444,9 @@ def _run_jobs(cfg: SynthConfig, jobs: list[VideoJob], staging: Path, total: int,
     results: list[dict[str, Any]] = []
     # Longest jobs first keeps both cores busy to the end.
     order = sorted(jobs, key=lambda j: -j.n_frames)
-    with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(q,)) as ex:
-        futures = [ex.submit(_worker, cfg, j, staging) for j in order]
-        pending = set(futures)
+    ex = ProcessPoolExecutor(max_workers=cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(q,))
+    try:
+        pending = {ex.submit(_worker, cfg, j, staging) for j in order}
         while pending:
             try:
                 while True:
@@ -457,6 +457,13 @@ def _run_jobs(cfg: SynthConfig, jobs: list[VideoJob], staging: Path, total: int,
             for f in [f for f in pending if f.done()]:
                 pending.discard(f)
                 results.append(f.result())
+    except BaseException:  # a failed video or Ctrl-C: stop the other renders now
+        for p in list(getattr(ex, "_processes", {}).values()):
+            p.terminate()
+        ex.shutdown(wait=False, cancel_futures=True)
+        manager.shutdown()
+        raise
+    ex.shutdown()
     while not q.empty():
         q.get()
         tick()
