@@ -1,0 +1,160 @@
+"""The per-scene marker stage: tag detections of every video, gripper calibrations, widths.
+
+What the Dagster assets ``tag_detections`` and ``gripper_calibration`` call (one function
+each). Videos are processed in parallel (one process per video, ``workers`` at a time).
+The mapping video is read with a stride of :data:`MAPPING_STRIDE` frames (its tags only
+serve the map's scale and the gravity check, which need no 30 detections a second); every
+other video at every frame.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from umi_ops.camera.fisheye import UMI_HERO9_2_7K, FisheyeIntrinsics
+from umi_ops.config import TagConfig
+from umi_ops.markers.detect import TAG_DETECTIONS_SCHEMA, detect_video
+from umi_ops.markers.width import (
+    GRIPPER_WIDTHS_SCHEMA,
+    GripperCalibration,
+    calibrate_gripper,
+    gripper_calibrations_table,
+    widths_for_video,
+)
+
+MAPPING_STRIDE = 3
+USABLE = ("ok", "rejected")  # rejected videos (e.g. an unpaired bimanual demo) still get tags
+
+
+def scene_intrinsics(scene_dir: Path, width: int, height: int) -> tuple[FisheyeIntrinsics, str]:
+    """The scene's ``camera_intrinsics.json`` if present, else UMI's HERO9 calibration (scaled)."""
+    path = Path(scene_dir) / "camera_intrinsics.json"
+    if path.exists():
+        intr = FisheyeIntrinsics.load(path)
+        src = str(path)
+    else:
+        intr, src = UMI_HERO9_2_7K, "UMI's HERO9 + Max Lens Mod calibration (no camera_intrinsics.json)"
+    if (intr.width, intr.height) != (width, height):
+        intr = intr.scaled(width, height)
+        src += f", scaled to {width}x{height}"
+    return intr, src
+
+
+def _detect_one(path: str, video_id: str, intr: FisheyeIntrinsics, tags: TagConfig, stride: int) -> pa.Table:
+    return detect_video(path, intr, tags, video_id=video_id, stride=stride)
+
+
+def detect_scene(
+    scene_dir: Path,
+    videos: pa.Table,
+    *,
+    tags: TagConfig | None = None,
+    workers: int = 2,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> pa.Table:
+    """Tag detections of every usable video of the scene (:data:`TAG_DETECTIONS_SCHEMA`), sorted."""
+    tags = tags or TagConfig()
+    rows = [r for r in videos.to_pylist() if r["status"] in USABLE and r["n_frames"]]
+    jobs = []
+    for r in rows:
+        intr, _ = scene_intrinsics(scene_dir, int(r["width"]), int(r["height"]))
+        stride = MAPPING_STRIDE if r["role"] == "mapping" else 1
+        jobs.append((str(r["path"]), str(r["video_id"]), intr, tags, stride))
+    tables: list[pa.Table] = []
+    if workers <= 1 or len(jobs) <= 1:
+        for k, j in enumerate(jobs):
+            tables.append(_detect_one(*j))
+            if progress:
+                progress(j[1], k + 1, len(jobs))
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+            futures = [ex.submit(_detect_one, *j) for j in jobs]
+            for k, (j, f) in enumerate(zip(jobs, futures, strict=True)):
+                tables.append(f.result())
+                if progress:
+                    progress(j[1], k + 1, len(jobs))
+    if not tables:
+        return TAG_DETECTIONS_SCHEMA.empty_table()
+    out = pa.concat_tables([t.cast(TAG_DETECTIONS_SCHEMA) for t in tables])
+    return out.sort_by([("video_id", "ascending"), ("frame_idx", "ascending"), ("tag_id", "ascending")])
+
+
+def _video_rows(t: pa.Table, video_id: str) -> pa.Table:
+    return t.filter(pc.equal(t["video_id"], video_id))
+
+
+def calibrate_scene(
+    scene: str,
+    videos: pa.Table,
+    detections: pa.Table,
+    frames: pa.Table,
+    *,
+    tags: TagConfig | None = None,
+    earlier: pa.Table | None = None,
+    max_gap_s: float = 0.5,
+) -> dict[str, pa.Table]:
+    """``gripper_calibrations`` (one row per gripper seen in the scene) and ``widths`` (per demo frame).
+
+    A gripper without a usable calibration video in this scene falls back to the newest ok
+    calibration of the same gripper (same finger tag ids) in ``earlier`` (other scenes'
+    ``gripper_calibrations`` rows), saying so in ``reason``; without one its demo widths are
+    ``unknown``, never invented.
+    """
+    tags = tags or TagConfig()
+    rows = [r for r in videos.to_pylist() if r["status"] in USABLE and r["gripper_id"] is not None]
+    grippers = sorted({int(r["gripper_id"]) for r in rows})
+    cals: dict[int, GripperCalibration] = {}
+    for g in grippers:
+        if g >= len(tags.finger_tag_ids):
+            continue
+        tag_ids = tags.finger_tag_ids[g]
+        calib_videos = [r for r in rows if r["role"] == "gripper_calibration" and int(r["gripper_id"]) == g]
+        attempts = [
+            calibrate_gripper(_video_rows(detections, r["video_id"]), tag_ids, r["camera_serial"], scene=scene,
+                              gripper_id=g, tags=tags)
+            for r in calib_videos
+        ]
+        good = [c for c in attempts if c.ok]
+        if good:
+            cals[g] = max(good, key=lambda c: c.n_frames)
+            continue
+        why = "; ".join(c.reason or "" for c in attempts) or f"no gripper calibration video of gripper {g}"
+        fallback = _earlier_calibration(earlier, scene, g, tag_ids)
+        if fallback is not None:
+            cals[g] = replace(fallback, scene=scene, reason=f"{why}; using the calibration of scene "
+                                                          f"{fallback.scene} (same finger tags {tag_ids})")
+        else:
+            serial = next((r["camera_serial"] for r in rows if int(r["gripper_id"]) == g), None)
+            cals[g] = GripperCalibration(scene, g, serial, None, tag_ids[0], tag_ids[1], None, None, None, None,
+                                         None, None, 0, "error", why)
+    widths = []
+    for r in rows:
+        if r["role"] != "demo":
+            continue
+        cal = cals.get(int(r["gripper_id"]))
+        if cal is None:
+            continue
+        widths.append(widths_for_video(_video_rows(detections, r["video_id"]), _video_rows(frames, r["video_id"]),
+                                       cal, video_id=r["video_id"], max_gap_s=max_gap_s))
+    w = pa.concat_tables([t.cast(GRIPPER_WIDTHS_SCHEMA) for t in widths]) if widths else \
+        GRIPPER_WIDTHS_SCHEMA.empty_table()
+    return {"gripper_calibrations": gripper_calibrations_table(list(cals.values())), "widths": w}
+
+
+def _earlier_calibration(earlier: pa.Table | None, scene: str, gripper: int,
+                         tag_ids: tuple[int, int]) -> GripperCalibration | None:
+    if earlier is None or earlier.num_rows == 0:
+        return None
+    cands = [r for r in earlier.to_pylist() if r["scene"] != scene and r["status"] == "ok"
+             and int(r["gripper_id"]) == gripper and (r["left_tag_id"], r["right_tag_id"]) == tag_ids]
+    if not cands:
+        return None
+    best = max(cands, key=lambda r: r["scene"])  # scene names sort by date in UMI's naming
+    return GripperCalibration(**{k: best[k] for k in GripperCalibration.__dataclass_fields__})
