@@ -24,6 +24,9 @@ VIEWS: dict[str, tuple[str, str | None]] = {
     "videos": ("video_timestamps", "videos"),
     "frames": ("video_timestamps", "frames"),
     "imu": ("video_timestamps", "imu"),
+    "tag_detections": ("tag_detections", None),
+    "gripper_calibrations": ("gripper_calibration", "gripper_calibrations"),
+    "gripper_widths": ("gripper_calibration", "widths"),
 }
 
 

@@ -1,0 +1,62 @@
+"""Marker assets: ``tag_detections`` (ArUco per frame, fisheye PnP) and ``gripper_calibration``
+(per-gripper width range, and the width of every demo frame)."""
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+from dagster import AssetExecutionContext, Output, asset
+
+from pipelines.metadata import markdown_counts, table_metadata
+from pipelines.partitions import scenes_partitions
+from pipelines.resources import UmiData
+
+
+@asset(partitions_def=scenes_partitions, group_name="markers", io_manager_key="parquet_io")
+def tag_detections(
+    context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table]
+) -> Output[pa.Table]:
+    """Finger and table tags of every frame (mapping video: every 3rd), corners and pose in the camera frame."""
+    from umi_ops.markers.stage import detect_scene
+
+    scene = context.partition_key
+
+    def progress(video_id: str, done: int, total: int) -> None:
+        context.log.info(f"{scene}: tags of {video_id} ({done}/{total} videos)")
+
+    table = detect_scene(umi.scene_dir(scene), video_timestamps["videos"], progress=progress)
+    ids = table.column("tag_id").to_pylist()
+    per_tag = sorted({i: ids.count(i) for i in set(ids)}.items())
+    return Output(table, metadata={
+        **table_metadata("tag_detections", table),
+        "dagster/row_count": table.num_rows,
+        "summary": markdown_counts(f"scene {scene}: tag detections", [(str(i), str(n)) for i, n in per_tag],
+                                   ("tag id", "detections")),
+    })
+
+
+@asset(partitions_def=scenes_partitions, group_name="markers", io_manager_key="parquet_io")
+def gripper_calibration(
+    context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table], tag_detections: pa.Table
+) -> Output[dict[str, pa.Table]]:
+    """Per gripper: finger width range from its calibration video; the width of every demo frame."""
+    from umi_ops.markers.stage import calibrate_scene
+
+    scene = context.partition_key
+    earlier_files = sorted((umi.path / "artifacts" / "gripper_calibration").glob("*/gripper_calibrations.parquet"))
+    earlier_files = [p for p in earlier_files if p.parent.name != scene]
+    earlier = pa.concat_tables([pq.read_table(p) for p in earlier_files]) if earlier_files else None
+    out = calibrate_scene(scene, video_timestamps["videos"], tag_detections, video_timestamps["frames"],
+                          earlier=earlier)
+    cals = out["gripper_calibrations"]
+    for r in cals.to_pylist():
+        msg = (f"gripper {r['gripper_id']} (camera {r['camera_serial']}): {r['status']}, width "
+               f"{r['min_width']}..{r['max_width']} m" + (f" ({r['reason']})" if r["reason"] else ""))
+        (context.log.info if r["status"] == "ok" else context.log.warning)(msg)
+    states = out["widths"].column("width_state").to_pylist()
+    return Output(out, metadata={
+        **table_metadata("gripper_calibrations", cals),
+        **table_metadata("widths", out["widths"]),
+        "dagster/row_count": cals.num_rows,
+        "summary": markdown_counts(
+            f"scene {scene}: demo frame widths", [(s, str(states.count(s))) for s in sorted(set(states))],
+            ("state", "frames")),
+    })
