@@ -3,7 +3,7 @@
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-from dagster import AssetExecutionContext, Output, asset
+from dagster import AssetExecutionContext, MetadataValue, Output, asset
 
 from pipelines.metadata import markdown_counts, table_metadata
 from pipelines.partitions import scenes_partitions
@@ -38,7 +38,7 @@ def gripper_calibration(
     context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table], tag_detections: pa.Table
 ) -> Output[dict[str, pa.Table]]:
     """Per gripper: finger width range from its calibration video; the width of every demo frame."""
-    from umi_ops.markers.stage import calibrate_scene
+    from umi_ops.markers.stage import calibrate_scene, scene_marker_picture
 
     scene = context.partition_key
     earlier_files = sorted((umi.path / "artifacts" / "gripper_calibration").glob("*/gripper_calibrations.parquet"))
@@ -52,7 +52,12 @@ def gripper_calibration(
                f"{r['min_width']}..{r['max_width']} m" + (f" ({r['reason']})" if r["reason"] else ""))
         (context.log.info if r["status"] == "ok" else context.log.warning)(msg)
     states = out["widths"].column("width_state").to_pylist()
+    picture = scene_marker_picture(umi.path / "artifacts" / "pictures" / f"{scene}_markers.png",
+                                   video_timestamps["videos"], tag_detections, out["widths"],
+                                   title=f"scene {scene}: finger and table tags, demo widths")
     return Output(out, metadata={
+        "picture": MetadataValue.path(str(picture)),
+        "picture_preview": MetadataValue.md(f"![tags and widths]({picture.as_uri()})"),
         **table_metadata("gripper_calibrations", cals),
         **table_metadata("widths", out["widths"]),
         "dagster/row_count": cals.num_rows,

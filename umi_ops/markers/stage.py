@@ -158,3 +158,23 @@ def _earlier_calibration(earlier: pa.Table | None, scene: str, gripper: int,
         return None
     best = max(cands, key=lambda r: r["scene"])  # scene names sort by date in UMI's naming
     return GripperCalibration(**{k: best[k] for k in GripperCalibration.__dataclass_fields__})
+
+
+def scene_marker_picture(
+    out_path: Path, videos: pa.Table, detections: pa.Table, widths: pa.Table, title: str = ""
+) -> Path:
+    """A PNG per scene: a frame of each role with the detected tags drawn, and width over time of the demos."""
+    from umi_ops.markers.pictures import sample_frames, scene_picture
+
+    samples = []
+    by_role: dict[str, dict[str, object]] = {}
+    for r in videos.to_pylist():
+        if r["status"] in USABLE and r["n_frames"] and r["role"] not in by_role:
+            by_role[str(r["role"])] = r
+    for role in ("mapping", "gripper_calibration", "demo"):
+        r = by_role.get(role)
+        if r is not None:
+            samples += sample_frames(Path(str(r["path"])), _video_rows(detections, str(r["video_id"])), n=1,
+                                     label=f"{r['file_name']} ({role})")
+    demo_ids = sorted(set(widths.column("video_id").to_pylist()))
+    return scene_picture(out_path, samples, [_video_rows(widths, v) for v in demo_ids], title=title)
