@@ -36,6 +36,10 @@ def test_umi_run_scene_then_sql(data_root: Path) -> None:
     assert rows == [("demo", 1), ("gripper_calibration", 1), ("mapping", 1)]
     _, n_imu = query(data_root, "SELECT count(*) FROM imu")
     assert n_imu[0][0] > 1000
+    # The marker stage ran too: one calibration row per gripper (ok, or an error with its reason), a picture.
+    _, cal = query(data_root, "SELECT gripper_id, status, reason FROM gripper_calibrations")
+    assert len(cal) == 1 and cal[0][0] == 0 and (cal[0][1] == "ok" or cal[0][2])
+    assert (data_root / "artifacts" / "pictures" / "first_markers.png").stat().st_size > 10_000
     s = runner.invoke(app, ["sql", "SELECT role, count(*) AS n FROM videos GROUP BY role ORDER BY role"])
     assert s.exit_code == 0 and "gripper_calibration" in s.output
     sc = runner.invoke(app, ["scenes"])
