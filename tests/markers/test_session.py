@@ -57,8 +57,9 @@ def test_table_tag_position_at_working_distance(marker_session) -> None:
         dists.append(d)
     e = np.concatenate(errs)
     assert e.size >= 20 and np.concatenate(dists).min() >= 0.3
-    # Median per-frame error; single frames of motion blur or a finger occluding the tag are worse.
-    assert np.median(e) <= 0.005, f"table tag median error {np.median(e) * 1e3:.1f} mm"
+    # Mean and median per-frame error (single frames of motion blur or a finger at the tag are worse).
+    assert np.median(e) <= 0.003, f"table tag median error {np.median(e) * 1e3:.1f} mm"
+    assert np.mean(e) <= 0.005, f"table tag mean error {np.mean(e) * 1e3:.1f} mm"
 
 
 def test_wrong_dictionary_gives_a_reason(marker_session) -> None:
@@ -90,3 +91,18 @@ def test_video_without_tags(tmp_path: Path, marker_session) -> None:
     assert d.num_rows == 0 and seen == list(range(12))
     c = calibrate_gripper(d, (0, 1), None)
     assert c.status == "error" and "never seen" in (c.reason or "")
+
+
+def test_table_tag_range_is_unbiased(marker_session) -> None:
+    """Corners from the tag's edges, not cornerSubPix: the tag does not look smaller (farther) than it is."""
+    from umi_ops import se3
+
+    rows = marker_session.detections["mapping"]
+    rows = rows.filter(pa.array(np.asarray(rows.column("tag_id").to_numpy()) == 13))
+    truth = pq.read_table(marker_session.gt_path("mapping"))
+    cols = {k: truth.column(k).to_numpy() for k in se3.pose_column_names("cam")}
+    t_true = se3.inv(se3.poses_from_columns("cam", cols))[rows.column("frame_idx").to_numpy()][:, :3, 3]
+    est = np.stack([rows.column(k).to_numpy() for k in ("tag_x", "tag_y", "tag_z")], axis=1)
+    ratio = np.linalg.norm(est, axis=1) / np.linalg.norm(t_true, axis=1) - 1
+    assert len(ratio) >= 10
+    assert abs(np.median(ratio)) < 0.004, f"range bias {np.median(ratio) * 100:.2f} %"

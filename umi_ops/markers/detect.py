@@ -2,7 +2,9 @@
 
 Per frame (:func:`detect_frame`, or :class:`TagDetector` to reuse one across frames): the configured tags (finger tags of every gripper and the
 table tag of :class:`~umi_ops.config.TagConfig`; other ids are ignored) are found with
-``cv2.aruco.ArucoDetector`` (a fast pass, then a thorough one when a finger tag is missing), their corners refined to sub-pixel accuracy, and each tag's pose
+``cv2.aruco.ArucoDetector`` (a fast pass, then a thorough one when a finger tag is missing), their corners refined to
+sub-pixel accuracy (the large table tag's corners from its edges, :mod:`umi_ops.markers.edges`, which
+cornerSubPix would bias inwards), and each tag's pose
 ``T_cam_tag`` (OpenCV camera frame, metres) is solved from its corners: the corners are
 undistorted with the fisheye model (``cv2.fisheye.undistortPoints``) to normalized image
 coordinates and passed to ``cv2.solvePnP(..., SOLVEPNP_IPPE_SQUARE)`` with an identity camera
@@ -32,6 +34,7 @@ from numpy.typing import NDArray
 from umi_ops import se3
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import TagConfig
+from umi_ops.markers.edges import refine_corners_by_edges
 
 __all__ = [
     "TAG_DETECTIONS_SCHEMA",
@@ -140,7 +143,11 @@ class TagDetector:
             size = self.sizes.get(tag_id)
             if size is None:
                 continue
-            det = self._pose(tag_id, np.asarray(c, dtype=np.float64).reshape(4, 2), size)
+            cxy = np.asarray(c, dtype=np.float64).reshape(4, 2)
+            if tag_id == self.tags.table_tag_id:  # large tag: unbiased corners from its edges
+                refined = refine_corners_by_edges(gray, cxy, self.intr)
+                cxy = refined if refined is not None else cxy
+            det = self._pose(tag_id, cxy, size)
             if det is None:
                 continue
             # A tag id seen twice (e.g. a reflection): keep the better fitting one.
