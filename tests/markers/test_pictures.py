@@ -15,7 +15,7 @@ from umi_ops.markers.width import calibrate_gripper, widths_for_video
 def test_scene_picture(tmp_path: Path, marker_session) -> None:
     s = marker_session
     samples = sample_frames(s.video_path("demo"), s.detections["demo"], n=3)
-    assert 1 <= len(samples) <= 3 and all(rows.num_rows >= 2 for _, _, rows in samples)
+    assert len(samples) in (1, 2, 3) and all(rows.num_rows >= 2 for _, _, rows in samples)
     truth = pq.read_table(s.gt_path("demo"))
     frames = pa.table({"video_id": ["markers/demo"] * truth.num_rows, "frame_idx": truth.column("frame_idx"),
                        "t_ns": truth.column("t_ns")})
