@@ -8,7 +8,8 @@ from typing import Annotated
 
 import typer
 
-from umi_ops.cli import app, data_root
+from umi_ops.artifacts import data_root
+from umi_ops.cli import app
 
 
 @app.command("run")

@@ -5,7 +5,7 @@ from pathlib import Path
 import pyarrow as pa
 from dagster import ConfigurableIOManager, InputContext, OutputContext
 
-from umi_ops.artifacts import read_artifact, write_artifact
+from umi_ops.artifacts import data_root, read_artifact, write_artifact
 
 
 class ParquetIOManager(ConfigurableIOManager):  # type: ignore[misc]
@@ -14,9 +14,7 @@ class ParquetIOManager(ConfigurableIOManager):  # type: ignore[misc]
     root: str = ""
 
     def _root(self) -> Path:
-        import os
-
-        return Path(self.root or os.environ.get("UMI_DATA", "umi_data"))
+        return data_root(self.root)
 
     def handle_output(self, context: OutputContext, obj: pa.Table | dict[str, pa.Table]) -> None:
         asset = context.asset_key.to_python_identifier()

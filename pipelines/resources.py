@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from dagster import ConfigurableResource
+
+from umi_ops.artifacts import data_root
 
 
 class UmiData(ConfigurableResource):  # type: ignore[misc]
@@ -15,7 +16,7 @@ class UmiData(ConfigurableResource):  # type: ignore[misc]
 
     @property
     def path(self) -> Path:
-        return Path(self.root or os.environ.get("UMI_DATA", "umi_data"))
+        return data_root(self.root)
 
     def scene_dir(self, scene: str) -> Path:
         return self.path / "sessions" / scene

@@ -10,18 +10,25 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 
-def write_table_atomic(table: pa.Table, path: Path) -> Path:
+def data_root(root: str | os.PathLike[str] | None = None) -> Path:
+    """The data root (DESIGN.md section 3): ``root`` if given, else ``$UMI_DATA``, else ``./umi_data``."""
+    return Path(root) if root else Path(os.environ.get("UMI_DATA", "umi_data"))
+
+
+def _replace_atomically(path: Path, write: Callable[[str], object]) -> Path:
+    """Call ``write(tmp)`` on a temporary name beside ``path``, fsync it, rename it to ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
     os.close(fd)
     try:
-        pq.write_table(table, tmp, compression="zstd")
+        write(tmp)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -31,20 +38,13 @@ def write_table_atomic(table: pa.Table, path: Path) -> Path:
     return path
 
 
+def write_table_atomic(table: pa.Table, path: Path) -> Path:
+    return _replace_atomically(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
+
+
 def write_text_atomic(path: Path, text: str) -> Path:
     """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return _replace_atomically(path, lambda tmp: Path(tmp).write_text(text))
 
 
 def artifact_path(root: Path, asset: str, scene: str, table: str | None = None) -> Path:

@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from umi_ops.artifacts import data_root
+
 app = typer.Typer(help="UMI: hand-held gripper videos to trained, deployed policies.", no_args_is_help=True,
                   add_completion=False)
-
-
-def data_root(root: Path | None = None) -> Path:
-    return Path(root) if root else Path(os.environ.get("UMI_DATA", "umi_data"))
 
 
 @app.callback()

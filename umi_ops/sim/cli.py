@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
 from fractions import Fraction
 from pathlib import Path
 
 import typer
+
+from umi_ops.artifacts import data_root as resolve_root
 
 _SHEET_OPTION = typer.Option(
     None, "--contact-sheet", help="Where to write the PNG contact sheet (default: <scene>/contact_sheet.png)."
@@ -40,7 +41,7 @@ def main(
         cfg = SynthConfig(
             task=task, scene=scene, demos=demos, seed=seed, grippers=grippers, width=width, height=height,
             fps=Fraction(fps), mirrors=mirrors, workers=workers, overwrite=overwrite,
-            data_root=data_root or Path(os.environ.get("UMI_DATA", "umi_data")),
+            data_root=resolve_root(data_root),
         )
     except (SynthError, ValueError, ZeroDivisionError) as e:
         typer.echo(f"error: {e}", err=True)
