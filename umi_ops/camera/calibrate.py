@@ -503,13 +503,51 @@ _FLAGS = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-10)
 
 
+def _equidistant_error(views: list[Detection], f: float, c: FloatArray) -> float:
+    """Median (over views) RMS pixel error of the best homography board -> image for an
+    equidistant lens (r = f theta) of focal ``f`` centred on ``c``: small near the true focal."""
+    errs = []
+    for v in views:
+        d = (v.image_points - c) / f
+        theta = np.linalg.norm(d, axis=1)
+        if np.max(theta) >= np.pi / 2 - 0.05:
+            errs.append(np.inf)
+            continue
+        scale = np.where(theta > 1e-12, np.tan(theta) / np.maximum(theta, 1e-12), 1.0)
+        und = d * scale[:, None]
+        H, _ = cv2.findHomography(v.object_points[:, :2], und, 0)
+        if H is None:
+            continue
+        q = cv2.perspectiveTransform(v.object_points[:, :2].reshape(-1, 1, 2), H).reshape(-1, 2)
+        rq = np.linalg.norm(q, axis=1)
+        back = q * (np.arctan(rq) / np.maximum(rq, 1e-12))[:, None] * f
+        errs.append(float(np.sqrt(np.mean(np.sum((back - d * f) ** 2, axis=1)))))
+    return float(np.median(errs)) if errs else np.inf
+
+
+def _initial_focal(views: list[Detection], size: tuple[int, int]) -> float:
+    """A starting focal length (px) for the fit: the equidistant lens that makes the views most
+    nearly homographies of the board (coarse grid in log f, then a finer one)."""
+    c = np.array([(size[0] - 1) / 2, (size[1] - 1) / 2])
+    base = max(size) / np.pi
+    grid = base * np.exp(np.linspace(np.log(0.25), np.log(8.0), 40))
+    errs = [_equidistant_error(views, float(f), c) for f in grid]
+    f0 = float(grid[int(np.argmin(errs))])
+    fine = f0 * np.exp(np.linspace(-0.1, 0.1, 11))
+    errs = [_equidistant_error(views, float(f), c) for f in fine]
+    return float(fine[int(np.argmin(errs))])
+
+
 def _fit_once(
-    views: list[Detection], size: tuple[int, int]
+    views: list[Detection], size: tuple[int, int], extra_flags: int = 0
 ) -> tuple[float, FloatArray, FloatArray, list[FloatArray], list[FloatArray]]:
     obj = [v.object_points.reshape(1, -1, 3).astype(np.float64) for v in views]
     img = [v.image_points.reshape(1, -1, 2).astype(np.float64) for v in views]
+    f0 = _initial_focal(views, size)
+    K0 = np.array([[f0, 0.0, (size[0] - 1) / 2], [0.0, f0, (size[1] - 1) / 2], [0.0, 0.0, 1.0]])
     rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(
-        obj, img, size, np.zeros((3, 3)), np.zeros((4, 1)), flags=_FLAGS, criteria=_CRITERIA
+        obj, img, size, K0, np.zeros((4, 1)), flags=_FLAGS | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS | extra_flags,
+        criteria=_CRITERIA,
     )
     return (
         float(rms),
@@ -522,11 +560,8 @@ def _fit_once(
 
 def _ill_conditioned_view(views: list[Detection], size: tuple[int, int]) -> int | None:
     """The index OpenCV names when it checks the views' conditioning, else None."""
-    obj = [v.object_points.reshape(1, -1, 3) for v in views]
-    img = [v.image_points.reshape(1, -1, 2) for v in views]
     try:
-        cv2.fisheye.calibrate(obj, img, size, np.zeros((3, 3)), np.zeros((4, 1)),
-                              flags=_FLAGS | cv2.fisheye.CALIB_CHECK_COND, criteria=_CRITERIA)
+        _fit_once(views, size, cv2.fisheye.CALIB_CHECK_COND)
     except cv2.error as e:
         m = re.search(r"input array (\d+)", str(e))
         return int(m.group(1)) if m else None
