@@ -63,6 +63,92 @@ def scenes(
     typer.echo(format_table(["scene", "files", "folder", "why", "catalog", "videos", "not ok"], out))
 
 
+@app.command("calibrate-camera")
+def calibrate_camera(
+    source: Annotated[Path, typer.Argument(help="A calibration video (GoPro MP4) or a folder of images.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for camera_intrinsics.json, the report and picture.")],
+    board: Annotated[str, typer.Option(help="Board type: charuco or chessboard.")] = "charuco",
+    squares: Annotated[str, typer.Option(help="Squares across x down, e.g. 7x5 (a chessboard of 9x7 "
+                                              "squares has 8x6 inner corners).")] = "7x5",
+    square_size: Annotated[float, typer.Option(help="Square edge (m).")] = 0.03,
+    marker_size: Annotated[float, typer.Option(help="ChArUco marker edge (m).")] = 0.022,
+    dictionary: Annotated[str, typer.Option("--dict", help="ChArUco marker dictionary.")] = "DICT_4X4_50",
+    every: Annotated[int, typer.Option(help="Look at every N-th video frame.")] = 1,
+    max_views: Annotated[int, typer.Option(help="Most views used in the fit (well spread ones).")] = 40,
+) -> None:
+    """Calibrate a fisheye camera (OpenCV fisheye / Kannala-Brandt, 4 coefficients) from a board,
+    and for a GoPro MP4 with GPMF also the IMU-to-camera rotation and time offset."""
+    from umi_ops.camera.calibrate import CalibrationError, board_from_options, calibrate_input
+
+    try:
+        spec = board_from_options(board, squares, square_size, marker_size, dictionary)
+        if every < 1:
+            raise ValueError(f"--every must be >= 1, got {every}")
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    with typer.progressbar(length=1, label=f"detecting the board in {source.name}", width=30) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.length = max(total, done)
+            bar.update(done - bar.pos)
+
+        try:
+            cal = calibrate_input(source, spec, out, every=every, max_views=max_views, on_progress=progress)
+        except CalibrationError as e:
+            bar.render_finish()
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+    r = cal.result
+    i = r.intrinsics
+    typer.echo(f"RMS {r.rms_px:.3f} px over {len(r.views)} views ({r.n_detected} with the board of {r.n_looked}); "
+               f"coverage {100 * r.coverage:.0f}% of the image")
+    typer.echo(f"fx {i.fx:.3f}  fy {i.fy:.3f}  cx {i.cx:.3f}  cy {i.cy:.3f}  (px, {i.width}x{i.height})")
+    typer.echo("k " + "  ".join(f"{v:.6f}" for v in i.k))
+    for name, why in r.dropped:
+        typer.echo(f"  dropped {name}: {why}")
+    al = cal.alignment
+    if al is not None:
+        rows = "  ".join("[" + " ".join(f"{v:+.4f}" for v in row) + "]" for row in al.R_cam_imu)
+        dev = f", {al.deviation_deg:.2f} deg from the model's nominal axes" if al.deviation_deg is not None else ""
+        typer.echo(f"IMU: time offset {1e3 * al.time_offset_s:+.2f} ms (t_imu = t_cam + offset), "
+                   f"residual {al.residual_rad_s:.3f} rad/s over {al.n_samples} pose pairs{dev}")
+        typer.echo(f"R_cam_imu {rows}")
+    elif cal.alignment_note:
+        typer.echo(f"IMU alignment: none ({cal.alignment_note})")
+    for kind, path in cal.paths.items():
+        typer.echo(f"  {kind}: {path}")
+
+
+@app.command("synth-calibration")
+def synth_calibration(
+    out: Annotated[Path, typer.Argument(help="The MP4 to write (ground truth goes beside it as <stem>_truth.json).")],
+    width: Annotated[int, typer.Option(help="Video width (4:3).")] = 640,
+    height: Annotated[int, typer.Option(help="Video height.")] = 480,
+    duration: Annotated[float, typer.Option(help="Seconds.")] = 12.0,
+    offset_ms: Annotated[float, typer.Option(help="IMU time offset to bake in (ms, t_imu = t_cam + offset).")] = 5.0,
+    seed: Annotated[int, typer.Option(help="Seed of the hand motion.")] = 0,
+) -> None:
+    """Record a virtual ChArUco calibration video (7x5 squares, 30 mm, 22 mm markers, DICT_4X4_50)
+    with the virtual gripper's fisheye camera and IMU."""
+    from umi_ops.sim.calibration_video import CalibrationVideoConfig, record_calibration_video
+
+    try:
+        cfg = CalibrationVideoConfig(width=width, height=height, duration_s=duration, time_offset_s=offset_ms / 1e3,
+                                     seed=seed)
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    with typer.progressbar(length=cfg.n_frames, label=f"rendering {out.name}", width=30) as bar:
+        truth = record_calibration_video(out, cfg, on_frame=lambda n: bar.update(n - bar.pos))
+    i = truth.intrinsics
+    typer.echo(f"wrote {truth.path} ({truth.n_frames} frames) and {out.with_name(out.stem + '_truth.json')}")
+    typer.echo(f"truth: fx {i.fx:.3f} fy {i.fy:.3f} cx {i.cx:.3f} cy {i.cy:.3f}, "
+               f"IMU offset {1e3 * truth.time_offset_s:+.2f} ms")
+    b = cfg.board
+    typer.echo(f"calibrate with: umi calibrate-camera {out} --board charuco --squares {b.cols}x{b.rows} "
+               f"--square-size {b.square_size} --marker-size {b.marker_size} --dict {b.dictionary} --out DIR")
+
+
 def _register() -> None:
     from umi_ops.gopro.cli import main as gopro_main
     from umi_ops.sim.cli import main as synth_main

@@ -39,12 +39,15 @@ __all__ = [
     "BoardSpec",
     "CalibrationError",
     "CalibrationResult",
+    "CameraCalibration",
     "CharucoSpec",
     "ChessboardSpec",
     "Detection",
     "DetectionSet",
     "board_from_options",
+    "board_rotations",
     "calibrate",
+    "calibrate_input",
     "calibrate_views",
     "coverage_fraction",
     "detect_images",
@@ -782,3 +785,75 @@ def write_calibration(result: CalibrationResult, out_dir: str | os.PathLike[str]
         raise RuntimeError("PNG encoding failed")
     png = _write_bytes_atomic(out / "calibration.png", buf.tobytes())
     return {"intrinsics": intr_path, "report": report_path, "picture": png}
+
+
+# ----------------------------------------------------------------------------- one call
+@dataclass
+class CameraCalibration:
+    """What :func:`calibrate_input` made: the fit, the IMU alignment (GoPro videos), the files."""
+
+    result: CalibrationResult
+    alignment: Any = None  # umi_ops.camera.imu_align.ImuCameraAlignment | None
+    alignment_note: str | None = None  # why there is no alignment
+    paths: dict[str, Path] = field(default_factory=dict)
+
+
+def board_rotations(det: DetectionSet, intr: FisheyeIntrinsics, min_corners: int = 6) -> tuple[FloatArray, FloatArray]:
+    """Frame times (K,) s and board rotations ``R_cam_board`` (K, 3, 3) of the detections with
+    at least ``min_corners`` corners (a pose needs a few; fewer ones are noisy)."""
+    ts, Rs = [], []
+    for d in det.detections:
+        if len(d) < min_corners or d.t_ns is None:
+            continue
+        try:
+            rvec, _ = board_pose(d, intr)
+        except CalibrationError:
+            continue
+        ts.append(d.t_ns / 1e9)
+        Rs.append(cv2.Rodrigues(rvec)[0])
+    return np.asarray(ts, dtype=np.float64), np.asarray(Rs, dtype=np.float64).reshape(-1, 3, 3)
+
+
+def calibrate_input(
+    source: str | os.PathLike[str],
+    board: BoardSpec,
+    out_dir: str | os.PathLike[str],
+    every: int = 1,
+    max_views: int = 40,
+    min_views: int = 8,
+    min_coverage: float = 0.25,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> CameraCalibration:
+    """Calibrate from a video file or an image folder and write the results into ``out_dir``.
+
+    Intrinsics, report and picture always (:func:`write_calibration`); for a GoPro MP4 with a
+    GPMF gyroscope also ``imu_camera_alignment.json`` (the IMU-to-camera rotation and time
+    offset, :mod:`umi_ops.camera.imu_align`). Raises :class:`CalibrationError` on refusal,
+    before anything is written."""
+    from umi_ops.camera.imu_align import AlignmentError, align_gopro_video, write_alignment
+
+    src = Path(source)
+    if src.is_dir():
+        det = detect_images(src, board, on_progress)
+    elif src.is_file():
+        det = detect_video(src, board, every, on_progress)
+    else:
+        raise CalibrationError(f"{src}: no such file or folder")
+    result = calibrate(det, max_views, min_views, min_coverage)
+    out = CameraCalibration(result)
+    out.paths = write_calibration(result, out_dir)
+    if det.fps is None:
+        out.alignment_note = "images: no IMU"
+        return out
+    t_s, R = board_rotations(det, result.intrinsics)
+    try:
+        al = align_gopro_video(src, t_s, R)
+    except AlignmentError as e:
+        out.alignment_note = str(e)
+        return out
+    if al is None:
+        out.alignment_note = "no GPMF gyroscope in this video"
+        return out
+    out.alignment = al
+    out.paths["imu_alignment"] = write_alignment(al, out_dir, extra={"source": str(src)})
+    return out
