@@ -190,3 +190,17 @@ def test_bad_board_options_are_clear() -> None:
         board_from_options("charuco", "7x5", 0.03, 0.04)
     with pytest.raises(ValueError, match="unknown ArUco dictionary"):
         board_from_options("charuco", "7x5", 0.03, 0.022, "DICT_9X9_1")
+
+
+def test_refuses_too_little_coverage(tmp_path: Path) -> None:
+    """Small boards in two opposite corners: they span the image, yet leave most of it empty."""
+    folder = tmp_path / "diagonal"
+    for k, f in enumerate([-0.3, 0.3] * 5):
+        _board_views(folder / "tmp", 1, 0.0, 0.22, seed=k)
+        img = cv2.imread(str(folder / "tmp" / "view00.png"), cv2.IMREAD_GRAYSCALE)
+        M = np.float32([[1, 0, f * 640], [0, 1, f * 480]])
+        cv2.imwrite(str(folder / f"d{k:02d}.png"), cv2.warpAffine(img, M, (640, 480), borderValue=(90,)))
+    det = detect_images(folder, REAL_BOARD)
+    assert len(det.detections) >= 8
+    with pytest.raises(CalibrationError, match=r"cover only \d+% of the image"):
+        calibrate(det)

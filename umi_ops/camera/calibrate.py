@@ -548,10 +548,18 @@ def _fit_once(
     img = [v.image_points.reshape(1, -1, 2).astype(np.float64) for v in views]
     f0 = _initial_focal(views, size)
     K0 = np.array([[f0, 0.0, (size[0] - 1) / 2], [0.0, f0, (size[1] - 1) / 2], [0.0, 0.0, 1.0]])
-    rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(
-        obj, img, size, K0, np.zeros((4, 1)), flags=_FLAGS | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS | extra_flags,
-        criteria=_CRITERIA,
-    )
+    try:
+        rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(
+            obj, img, size, K0, np.zeros((4, 1)),
+            flags=_FLAGS | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS | extra_flags, criteria=_CRITERIA,
+        )
+    except cv2.error:
+        if extra_flags & cv2.fisheye.CALIB_CHECK_COND:
+            raise
+        # OpenCV's own start (focal from the image size) as a second try.
+        rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(
+            obj, img, size, np.zeros((3, 3)), np.zeros((4, 1)), flags=_FLAGS | extra_flags, criteria=_CRITERIA
+        )
     return (
         float(rms),
         np.asarray(K, dtype=np.float64),
@@ -601,7 +609,11 @@ def calibrate_views(
         except cv2.error as e:
             bad = _ill_conditioned_view(views, size)
             if bad is None:
-                raise CalibrationError(f"{source}: the fisheye fit failed ({str(e).strip().splitlines()[-1]})") from e
+                detail = " ".join(line.strip(" >") for line in str(e).strip().splitlines()[-4:])
+                raise CalibrationError(
+                    f"{source}: the fisheye fit failed: OpenCV could not start from these views ({detail}); "
+                    "add views with the whole board closer to the camera"
+                ) from e
             dropped.append((views[bad].name, "ill-conditioned (board nearly edge-on or too few corners)"))
             views.pop(bad)
             continue
