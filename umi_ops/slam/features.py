@@ -1,0 +1,93 @@
+"""Image features shared by mapping and localization: OpenCV SIFT as RootSIFT bytes.
+
+OpenCV's SIFT is about six times faster than COLMAP's CPU SIFT on this machine (50 ms
+against 300 ms per 640x480 frame), so both the map and the localizer use it; the map's
+keypoints and descriptors are written into the COLMAP database by hand, and COLMAP does
+the matching, verification and SfM. Descriptors are RootSIFT scaled to bytes the way
+COLMAP stores its own (``L1_ROOT`` normalization, times 512), so COLMAP's matcher
+thresholds keep their meaning.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from umi_ops.camera.fisheye import FisheyeIntrinsics
+
+__all__ = ["Features", "SiftExtractor", "image_mask", "iter_frames"]
+
+U8 = NDArray[np.uint8]
+F32 = NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class Features:
+    """``xy`` (N,2) px, ``scale_ori`` (N,2) (size px, angle rad), ``desc`` (N,128) uint8."""
+
+    xy: F32
+    scale_ori: F32
+    desc: U8
+
+    def __len__(self) -> int:
+        return int(self.xy.shape[0])
+
+    @property
+    def colmap_keypoints(self) -> F32:
+        """(N,4) ``x, y, scale, orientation`` with COLMAP's pixel-centre convention (+0.5)."""
+        return np.column_stack([self.xy + 0.5, self.scale_ori]).astype(np.float32)
+
+
+def root_sift_bytes(desc: NDArray[np.float32]) -> U8:
+    d = np.asarray(desc, dtype=np.float32)
+    d = d / np.maximum(d.sum(axis=1, keepdims=True), 1e-9)
+    return np.clip(np.round(np.sqrt(d) * 512.0), 0, 255).astype(np.uint8)
+
+
+class SiftExtractor:
+    """SIFT keypoints inside ``mask`` (255 = usable), strongest first, at most ``max_features``."""
+
+    def __init__(self, mask: U8 | None, max_features: int = 2000, contrast: float = 0.015) -> None:
+        self.mask = mask
+        self.max_features = max_features
+        self._sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast)
+
+    def __call__(self, gray: U8) -> Features:
+        kps, desc = self._sift.detectAndCompute(gray, self.mask)
+        if not kps:
+            return Features(np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8))
+        xy = np.array([k.pt for k in kps], dtype=np.float32)
+        so = np.array([(k.size, np.deg2rad(k.angle)) for k in kps], dtype=np.float32)
+        return Features(xy, so, root_sift_bytes(desc))
+
+
+def image_mask(intr: FisheyeIntrinsics, excluded: U8 | None = None, max_theta_deg: float = 80.0) -> U8:
+    """Where features may be taken (255): inside the fisheye image circle (``max_theta_deg``
+    off axis) and outside ``excluded`` (UMI's ``slam_mask.png`` convention: gripper and
+    mirrors drawn white on black; any size, resized to the image)."""
+    h, w = intr.height, intr.width
+    uv = np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1).reshape(-1, 2).astype(np.float64)
+    rays = intr.unproject(uv)
+    theta = np.degrees(np.arccos(np.clip(rays[:, 2] / np.linalg.norm(rays, axis=1), -1, 1)))
+    m = (theta < max_theta_deg).reshape(h, w).astype(np.uint8) * 255
+    if excluded is not None:
+        if excluded.shape != (h, w):
+            excluded = cv2.resize(excluded, (w, h), interpolation=cv2.INTER_NEAREST)
+        m = np.where(excluded > 127, 0, m).astype(np.uint8)
+    return m
+
+
+def iter_frames(path: Path | str, stride: int = 1) -> Iterator[tuple[int, U8]]:
+    """``(frame_idx, gray)`` of every ``stride``-th decoded frame of the video at ``path``."""
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        for k, frame in enumerate(container.decode(stream)):
+            if k % stride == 0:
+                yield k, np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)

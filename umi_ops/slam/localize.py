@@ -1,0 +1,270 @@
+"""Visual localization of a video in a scene map: a tracking front end against fixed map points.
+
+Per frame, the map points seen in the previous frame are followed with pyramidal KLT
+(forward-backward checked) and the camera pose is solved from those 2D-3D pairs with
+COLMAP's LO-RANSAC P3P on the fisheye model plus refinement. Every ``refresh_every``
+frames, and whenever tracking thins out, SIFT features of the frame are matched against the
+descriptors of the map keyframes nearest to the predicted pose (all keyframes after a loss),
+which adds points and removes KLT drift. A frame whose pose has too few inliers has no visual
+pose; the inertial smoother (:mod:`umi_ops.slam.smoother`) bridges it or marks it lost.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pycolmap
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from umi_ops import se3
+from umi_ops.slam.features import Features, SiftExtractor
+from umi_ops.slam.mapping import SceneMap, colmap_camera
+
+__all__ = ["LocalizeOptions", "MapIndex", "VisualPose", "localize_frames"]
+
+FloatArray = NDArray[np.float64]
+U8 = NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class LocalizeOptions:
+    refresh_every: int = 3
+    min_tracked: int = 80  # fewer KLT-tracked points than this: refresh with SIFT now
+    min_inliers: int = 25  # fewer inliers than this: no visual pose for the frame
+    max_error_px: float = 2.5
+    ratio: float = 0.85
+    search_radius_px: float = 30.0
+    near_keyframes: int = 6
+    max_track_age: int = 12  # frames a KLT track may go without a descriptor match
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class VisualPose:
+    frame_idx: int
+    T_world_cam: FloatArray | None
+    n_inliers: int
+    reproj_px: float
+    relocalized: bool
+
+
+class MapIndex:
+    """Map points and, per keyframe, the descriptors of its observations, for 2D-3D matching."""
+
+    def __init__(self, scene_map: SceneMap) -> None:
+        rec = scene_map.reconstruction
+        by_name = {kf.name: kf for kf in scene_map.keyframes}
+        self.points = np.zeros((0, 3))
+        ids = sorted(rec.point3D_ids())
+        index = {pid: i for i, pid in enumerate(ids)}
+        self.points = np.array([rec.points3D[p].xyz for p in ids], dtype=np.float64).reshape(-1, 3)
+        self.kf_desc: list[NDArray[np.float32]] = []
+        self.kf_pidx: list[NDArray[np.int64]] = []
+        self.kf_pose: list[FloatArray] = []
+        for image in sorted(rec.images.values(), key=lambda im: im.name):
+            if not image.has_pose or image.name not in by_name:
+                continue
+            feats: Features = by_name[image.name].features
+            rows, pidx = [], []
+            for k, p2 in enumerate(image.points2D):
+                if p2.has_point3D() and k < len(feats):
+                    rows.append(k)
+                    pidx.append(index[p2.point3D_id])
+            self.kf_desc.append(feats.desc[np.array(rows, dtype=np.int64)].astype(np.float32))
+            self.kf_pidx.append(np.array(pidx, dtype=np.int64))
+            self.kf_pose.append(scene_map.T_world_cam[image.name])
+        if not self.kf_pose:
+            raise ValueError("the map has no registered keyframes")
+        self.centers = np.array([T[:3, 3] for T in self.kf_pose])
+        self.axes = np.array([T[:3, 2] for T in self.kf_pose])
+        self.all_desc = np.concatenate(self.kf_desc)
+        self.all_pidx = np.concatenate(self.kf_pidx)
+        self.flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+        self.flann.add([self.all_desc])
+        self.flann.train()
+        scale = float(np.median(np.linalg.norm(self.centers - self.centers.mean(0), axis=1))) or 1.0
+        self._scale = scale
+
+    def near(self, T_world_cam: FloatArray, k: int) -> list[int]:
+        """The ``k`` keyframes that look most like a camera at ``T_world_cam`` would."""
+        d = np.linalg.norm(self.centers - T_world_cam[:3, 3], axis=1) / self._scale
+        a = 1.0 - self.axes @ T_world_cam[:3, 2]
+        return [int(i) for i in np.argsort(d + 2.0 * a)[:k]]
+
+    def candidates(self, keyframes: list[int] | None) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
+        if keyframes is None:
+            return self.all_desc, self.all_pidx
+        return (np.concatenate([self.kf_desc[i] for i in keyframes]),
+                np.concatenate([self.kf_pidx[i] for i in keyframes]))
+
+
+class _Solver:
+    def __init__(self, scene_map: SceneMap, opts: LocalizeOptions) -> None:
+        self.camera = colmap_camera(scene_map.intrinsics)
+        self.est = pycolmap.AbsolutePoseEstimationOptions()
+        self.est.ransac.max_error = opts.max_error_px
+        self.est.ransac.random_seed = opts.seed
+        self.est.ransac.num_threads = 1
+        self.ref = pycolmap.AbsolutePoseRefinementOptions()
+        self.intr = scene_map.intrinsics
+
+    def solve(self, xy: FloatArray, X: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]] | None:
+        if len(xy) < 4:
+            return None
+        out = pycolmap.estimate_and_refine_absolute_pose(xy + 0.5, X, self.camera, self.est, self.ref)
+        if out is None:
+            return None
+        T_cw = np.vstack([out["cam_from_world"].matrix(), [0, 0, 0, 1]])
+        return se3.inv(T_cw), np.asarray(out["inlier_mask"], dtype=bool)
+
+    def reprojection(self, T_world_cam: FloatArray, xy: FloatArray, X: FloatArray) -> FloatArray:
+        pc = se3.transform_points(se3.inv(T_world_cam), X)
+        err = np.full(len(xy), np.inf)
+        front = pc[:, 2] > 1e-6
+        if front.any():
+            err[front] = np.linalg.norm(self.intr.project(pc[front]) - xy[front], axis=1)
+        return err
+
+
+def _pick(qrows: NDArray[np.int64], cand: NDArray[np.int64], dist: FloatArray, cand_pid: NDArray[np.int64],
+          ratio: float, max_dist: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Ratio test against the best candidate of a *different* map point; one query per point.
+
+    ``cand`` (N,K) candidate rows (-1 = none), ``dist`` (N,K) descriptor distances."""
+    dist = np.where(cand >= 0, dist, np.inf)
+    order = np.argsort(dist, axis=1)
+    d_sorted = np.take_along_axis(dist, order, 1)
+    pid = np.where(cand >= 0, cand_pid[np.maximum(cand, 0)], -1)
+    p_sorted = np.take_along_axis(pid, order, 1)
+    best_pid, best_d = p_sorted[:, 0], d_sorted[:, 0]
+    other = np.where(p_sorted != best_pid[:, None], d_sorted, np.inf).min(axis=1)
+    ok = np.isfinite(best_d) & (best_d < max_dist) & (best_d < ratio * other)
+    best: dict[int, tuple[float, int]] = {}
+    for q, p, d in zip(qrows[ok], best_pid[ok], best_d[ok], strict=True):
+        if p not in best or d < best[p][0]:
+            best[int(p)] = (float(d), int(q))
+    pts = np.array(sorted(best), dtype=np.int64)
+    return np.array([best[p][1] for p in pts], dtype=np.int64), pts
+
+
+MAX_DESC_DIST = 0.7 * 512  # COLMAP's max_distance on RootSIFT bytes
+
+
+def _guided_match(query: Features, T_pred: FloatArray, index: MapIndex, kfs: list[int], solver: _Solver,
+                  radius: float, ratio: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Matches between query keypoints and the map points of ``kfs`` projected near them."""
+    desc, pidx = index.candidates(kfs)
+    pc = se3.transform_points(se3.inv(T_pred), index.points[pidx])
+    front = np.flatnonzero(pc[:, 2] > 0.01)
+    if len(query) == 0 or len(front) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    uv = solver.intr.project(pc[front])
+    tree = cKDTree(uv)
+    k = min(8, len(front))
+    _, j = tree.query(query.xy.astype(np.float64), k=k, distance_upper_bound=radius)
+    j = np.asarray(j).reshape(len(query), k)
+    cand = np.where(j < len(front), front[np.minimum(j, len(front) - 1)], -1)
+    qd = query.desc.astype(np.float32)
+    cd = desc[np.maximum(cand, 0)]
+    dist = np.linalg.norm(cd - qd[:, None, :], axis=2).astype(np.float64)
+    return _pick(np.arange(len(query), dtype=np.int64), cand, dist, pidx, ratio, MAX_DESC_DIST)
+
+
+def _global_match(query: Features, index: MapIndex, ratio: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Matches between query keypoints and every map observation (approximate nearest neighbours)."""
+    if len(query) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    knn = index.flann.knnMatch(query.desc.astype(np.float32), k=6)
+    n = len(query)
+    cand = np.full((n, 6), -1, np.int64)
+    dist = np.full((n, 6), np.inf)
+    for qi, ms in enumerate(knn):
+        for c, m in enumerate(ms):
+            cand[qi, c] = m.trainIdx
+            dist[qi, c] = m.distance
+    return _pick(np.arange(n, dtype=np.int64), cand, dist, index.all_pidx, ratio, MAX_DESC_DIST)
+
+
+def localize_frames(
+    frames: Iterable[tuple[int, U8]],
+    scene_map: SceneMap,
+    index: MapIndex,
+    extractor: SiftExtractor,
+    opts: LocalizeOptions | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> list[VisualPose]:
+    """Visual poses of ``(frame_idx, gray)`` frames in the map's world frame, one per frame."""
+    opts = opts or LocalizeOptions()
+    solver = _Solver(scene_map, opts)
+    out: list[VisualPose] = []
+    prev: U8 | None = None
+    t_xy = np.zeros((0, 2))
+    t_pid = np.zeros(0, np.int64)
+    t_age = np.zeros(0, np.int64)
+    T_prev: FloatArray | None = None
+    T_prev2: FloatArray | None = None
+    since_refresh = 0
+    for frame_idx, gray in frames:
+        # 1. Follow last frame's inlier points.
+        if prev is not None and len(t_xy):
+            p0 = t_xy.astype(np.float32).reshape(-1, 1, 2)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, winSize=(21, 21), maxLevel=3)
+            pb, stb, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, winSize=(21, 21), maxLevel=3)
+            fb = np.linalg.norm(pb.reshape(-1, 2) - t_xy, axis=1)
+            ok = (st.ravel() == 1) & (stb.ravel() == 1) & (fb < 0.5)
+            t_xy, t_pid, t_age = p1.reshape(-1, 2)[ok].astype(np.float64), t_pid[ok], t_age[ok] + 1
+            keep = t_age <= opts.max_track_age
+            t_xy, t_pid, t_age = t_xy[keep], t_pid[keep], t_age[keep]
+        prev = gray
+        # 2. Predicted pose: constant velocity.
+        T_pred = None
+        if T_prev is not None:
+            T_pred = T_prev if T_prev2 is None else T_prev @ se3.inv(T_prev2) @ T_prev
+        # 3. Refresh with descriptor matches when due, thin, or lost.
+        since_refresh += 1
+        relocalized = False
+        if T_pred is None or since_refresh >= opts.refresh_every or len(t_xy) < opts.min_tracked:
+            since_refresh = 0
+            relocalized = True
+            feats = extractor(gray)
+            if T_pred is not None:
+                kfs = index.near(T_pred, opts.near_keyframes)
+                rows, pts = _guided_match(feats, T_pred, index, kfs, solver, opts.search_radius_px, opts.ratio)
+            else:
+                rows, pts = _global_match(feats, index, opts.ratio)
+            if T_pred is None and len(rows) < opts.min_inliers:
+                rows, pts = rows[:0], pts[:0]
+            new_xy = feats.xy[rows].astype(np.float64)
+            # Descriptor matches replace KLT tracks of the same points (no drift).
+            fresh = ~np.isin(t_pid, pts)
+            t_xy = np.concatenate([new_xy, t_xy[fresh]])
+            t_pid = np.concatenate([pts, t_pid[fresh]])
+            t_age = np.concatenate([np.zeros(len(pts), np.int64), t_age[fresh]])
+        # 4. Pose.
+        sol = solver.solve(t_xy, index.points[t_pid]) if len(t_xy) >= opts.min_inliers else None
+        if sol is None and not relocalized and T_pred is not None:
+            sol = None
+        pose = None
+        n_in, rms = 0, float("nan")
+        if sol is not None:
+            T, inl = sol
+            err = solver.reprojection(T, t_xy, index.points[t_pid])
+            good = inl & (err < opts.max_error_px)
+            n_in = int(good.sum())
+            if n_in >= opts.min_inliers:
+                pose = T
+                rms = float(np.sqrt(np.mean(err[good] ** 2)))
+                t_xy, t_pid, t_age = t_xy[good], t_pid[good], t_age[good]
+        if pose is None:
+            t_xy, t_pid, t_age = t_xy[:0], t_pid[:0], t_age[:0]
+            T_prev = T_prev2 = None
+        else:
+            T_prev2, T_prev = T_prev, pose
+        out.append(VisualPose(int(frame_idx), pose, n_in, rms, relocalized))
+        if progress is not None:
+            progress(int(frame_idx))
+    return out
