@@ -325,9 +325,11 @@ def build_map(
     if len(keyframes) < 3:
         raise MappingError(f"only {len(keyframes)} keyframe(s) in the mapping video(s): the camera barely moved")
     for i, kf in enumerate(keyframes):
-        kf.name = f"kf{i:04d}_{kf.video_id}_{kf.frame_idx:06d}.png"
+        safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in kf.video_id)
+        kf.name = f"kf{i:04d}_{safe}_{kf.frame_idx:06d}.png"
 
     pycolmap.set_random_seed(opts.seed)
+    pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING chatter; errors still show
     work = Path(tempfile.mkdtemp(prefix="umi_map_", dir=work_root))
     try:
         rec = _sfm(keyframes, intr, work, opts, say)

@@ -1,0 +1,389 @@
+"""The per-scene SLAM stage: what the Dagster assets ``scene_map`` and ``localized_trajectories`` call.
+
+- :func:`map_scene` builds the scene's map from its mapping video(s) and returns a one-row
+  ``map_summary`` (``status`` ``ok`` or ``failed`` with the ``reason``) and a ``keyframes`` table.
+  The map itself (COLMAP model, keyframe features, intrinsics) goes to ``map_dir``.
+- :func:`localize_scene` localizes every demo video in that map (one process per video,
+  ``workers`` at a time) and returns ``trajectories`` (one row per demo frame, DESIGN.md
+  section 5) and ``localization`` (one row per demo video: counts per state, status, reason).
+  Each video's trajectory is also written in UMI's ``camera_trajectory.csv`` layout.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import multiprocessing as mp
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+from numpy.typing import NDArray
+
+from umi_ops import se3
+from umi_ops.artifacts import write_text_atomic
+from umi_ops.config import GripperGeometry, TagConfig
+from umi_ops.markers.stage import scene_intrinsics
+from umi_ops.slam.features import SiftExtractor, image_mask, iter_frames
+from umi_ops.slam.localize import LocalizeOptions, MapIndex, localize_frames
+from umi_ops.slam.mapping import MapOptions, MappingError, build_map, load_map
+from umi_ops.slam.smoother import SmoothOptions, smooth_video
+
+__all__ = [
+    "KEYFRAMES_SCHEMA", "LOCALIZATION_SCHEMA", "MAP_SUMMARY_SCHEMA", "SlamConfig", "TRAJECTORIES_SCHEMA",
+    "load_slam_mask", "localize_scene", "map_scene", "umi_camera_trajectory_csv",
+]
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+MAP_SUMMARY_SCHEMA = pa.schema([
+    pa.field("scene", pa.string(), nullable=False),
+    pa.field("status", pa.string(), nullable=False),  # ok | failed
+    pa.field("reason", pa.string()),
+    pa.field("mapping_videos", pa.string()),
+    pa.field("n_keyframes", pa.int32()),
+    pa.field("n_registered", pa.int32()),
+    pa.field("n_points", pa.int32()),
+    pa.field("reprojection_px", pa.float64()),
+    pa.field("scale_m_per_unit", pa.float64()),
+    pa.field("tag_views", pa.int32()),
+    pa.field("tag_reprojection_px", pa.float64()),
+    pa.field("scale_confidence", pa.float64()),  # 1 - relative scale uncertainty from the tag fit
+    pa.field("gravity_angle_deg", pa.float64()),
+    pa.field("map_dir", pa.string()),
+    pa.field("seconds", pa.float64()),
+])
+
+KEYFRAMES_SCHEMA = pa.schema([
+    pa.field("scene", pa.string(), nullable=False),
+    pa.field("name", pa.string(), nullable=False),
+    pa.field("video_id", pa.string(), nullable=False),
+    pa.field("frame_idx", pa.int32(), nullable=False),
+    pa.field("registered", pa.bool_(), nullable=False),
+    pa.field("n_points", pa.int32(), nullable=False),
+    pa.field("sees_tag", pa.bool_(), nullable=False),
+    *[pa.field(c, pa.float64()) for c in se3.pose_column_names("cam")],
+])
+
+TRAJECTORIES_SCHEMA = pa.schema([
+    pa.field("scene", pa.string(), nullable=False),
+    pa.field("video_id", pa.string(), nullable=False),
+    pa.field("gripper_id", pa.int32()),
+    pa.field("frame_idx", pa.int32(), nullable=False),
+    pa.field("t_ns", pa.int64(), nullable=False),
+    pa.field("state", pa.string(), nullable=False),  # tracked | inertial | lost
+    *[pa.field(c, pa.float64()) for c in se3.pose_column_names("tcp")],
+    *[pa.field(c, pa.float64()) for c in se3.pose_column_names("cam")],
+    pa.field("n_inliers", pa.int32(), nullable=False),
+    pa.field("reproj_px", pa.float32()),
+])
+
+LOCALIZATION_SCHEMA = pa.schema([
+    pa.field("scene", pa.string(), nullable=False),
+    pa.field("video_id", pa.string(), nullable=False),
+    pa.field("file_name", pa.string()),
+    pa.field("gripper_id", pa.int32()),
+    pa.field("status", pa.string(), nullable=False),  # ok | failed
+    pa.field("reason", pa.string()),
+    pa.field("n_frames", pa.int32(), nullable=False),
+    pa.field("tracked", pa.int32(), nullable=False),
+    pa.field("inertial", pa.int32(), nullable=False),
+    pa.field("lost", pa.int32(), nullable=False),
+    pa.field("kept_fraction", pa.float64(), nullable=False),
+    pa.field("visual_outliers", pa.int32(), nullable=False),
+    pa.field("seconds", pa.float64(), nullable=False),
+    pa.field("csv_path", pa.string()),
+])
+
+#: ORB-SLAM3 tracking states as UMI's camera_trajectory.csv carries them.
+UMI_STATE = {"tracked": 2, "inertial": 3, "lost": 4}
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    tags: TagConfig = field(default_factory=TagConfig)
+    gripper: GripperGeometry = field(default_factory=GripperGeometry)
+    mapping: MapOptions = field(default_factory=MapOptions)
+    localize: LocalizeOptions = field(default_factory=LocalizeOptions)
+    smooth: SmoothOptions = field(default_factory=SmoothOptions)
+    workers: int = 2
+
+
+MASK_NAMES = ("slam_mask.png", "masks/mask_slam_mask.png", "masks/slam_mask.png")
+
+
+def load_slam_mask(scene_dir: Path) -> tuple[NDArray[np.uint8] | None, str]:
+    """The scene's SLAM mask (UMI convention: gripper and mirrors white) and where it came from."""
+    for name in MASK_NAMES:
+        p = Path(scene_dir) / name
+        if p.exists():
+            m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+            if m is None:
+                raise ValueError(f"{p}: not a readable image")
+            return m, str(p)
+    return None, "none (only the fisheye image circle is used)"
+
+
+def _rows_of(t: pa.Table, video_id: str) -> pa.Table:
+    return t.filter(pc.field("video_id") == video_id)
+
+
+def _accel_lookup(imu: pa.Table, frames: pa.Table) -> Callable[[str, int], FloatArray | None]:
+    """``accel_at(video_id, frame_idx)``: mean specific force over +-0.1 s when the camera is still."""
+    cache: dict[str, tuple[NDArray[np.int64], FloatArray, FloatArray, dict[int, int]]] = {}
+
+    def at(video_id: str, frame_idx: int) -> FloatArray | None:
+        if video_id not in cache:
+            rows = _rows_of(imu, video_id).sort_by("t_ns")
+            fr = _rows_of(frames, video_id)
+            cache[video_id] = (
+                rows.column("t_ns").to_numpy(),
+                np.column_stack([rows.column(c).to_numpy() for c in ("ax", "ay", "az")]),
+                np.column_stack([rows.column(c).to_numpy() for c in ("gx", "gy", "gz")]),
+                dict(zip(fr.column("frame_idx").to_pylist(), fr.column("t_ns").to_pylist(), strict=True)),
+            )
+        t, a, g, ft = cache[video_id]
+        if frame_idx not in ft or not len(t):
+            return None
+        sel = np.abs(t - ft[frame_idx]) <= 100_000_000
+        if sel.sum() < 5:
+            return None
+        f = a[sel].mean(axis=0)
+        still = np.linalg.norm(g[sel], axis=1).max() < 0.3 and abs(np.linalg.norm(f) - 9.81) < 0.3
+        return f if still else None
+
+    return at
+
+
+def map_scene(
+    scene: str,
+    scene_dir: Path,
+    videos: pa.Table,
+    frames: pa.Table,
+    imu: pa.Table,
+    map_dir: Path,
+    *,
+    config: SlamConfig | None = None,
+    work_root: Path | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, pa.Table]:
+    """Map the scene from its ``ok`` mapping videos; ``map_summary`` says ``ok`` or why not."""
+    cfg = config or SlamConfig()
+    t_start = time.perf_counter()
+    rows = [r for r in videos.to_pylist() if r["status"] == "ok" and r["role"] == "mapping" and r["n_frames"]]
+    summary: dict[str, object] = {f.name: None for f in MAP_SUMMARY_SCHEMA}
+    summary.update(scene=scene, status="failed", map_dir=str(map_dir),
+                   mapping_videos=", ".join(r["file_name"] for r in rows))
+    keyframes = KEYFRAMES_SCHEMA.empty_table()
+    if not rows:
+        summary["reason"] = "no usable mapping video in the scene (see videos.role / videos.error)"
+    else:
+        intr, _ = scene_intrinsics(scene_dir, int(rows[0]["width"]), int(rows[0]["height"]))
+        excluded, _ = load_slam_mask(scene_dir)
+        mask = image_mask(intr, excluded)
+        try:
+            sm = build_map([(r["video_id"], Path(r["path"])) for r in rows], intr, map_dir, tags=cfg.tags, mask=mask,
+                           accel_at=_accel_lookup(imu, frames), opts=cfg.mapping, work_root=work_root,
+                           progress=progress)
+        except MappingError as e:
+            summary["reason"] = str(e)
+        else:
+            summary.update(
+                status="ok", n_keyframes=len(sm.keyframes), n_registered=sm.n_registered, n_points=sm.n_points,
+                reprojection_px=sm.mean_reprojection_px, scale_m_per_unit=sm.scale, tag_views=sm.tag_views,
+                tag_reprojection_px=sm.tag_residual_px, scale_confidence=1.0 - sm.scale_spread,
+                gravity_angle_deg=sm.gravity_angle_deg)
+            keyframes = _keyframes_table(scene, sm)
+    summary["seconds"] = time.perf_counter() - t_start
+    return {"map_summary": pa.Table.from_pylist([summary], schema=MAP_SUMMARY_SCHEMA), "keyframes": keyframes}
+
+
+def _keyframes_table(scene: str, sm: object) -> pa.Table:
+    from umi_ops.slam.mapping import SceneMap
+
+    assert isinstance(sm, SceneMap)
+    rec = sm.reconstruction
+    names = {img.name: img for img in rec.images.values()}
+    poses = np.array([sm.T_world_cam.get(k.name, np.full((4, 4), np.nan)) for k in sm.keyframes]).reshape(-1, 4, 4)
+    cols: dict[str, object] = {
+        "scene": [scene] * len(sm.keyframes),
+        "name": [k.name for k in sm.keyframes],
+        "video_id": [k.video_id for k in sm.keyframes],
+        "frame_idx": [k.frame_idx for k in sm.keyframes],
+        "registered": [k.name in sm.T_world_cam for k in sm.keyframes],
+        "n_points": [int(names[k.name].num_points3D) if k.name in names and names[k.name].has_pose else 0
+                     for k in sm.keyframes],
+        "sees_tag": [k.tag_corners is not None for k in sm.keyframes],
+    }
+    for name, values in se3.pose_columns("cam", poses).items():
+        cols[name] = pa.array(values, pa.float64(), mask=np.isnan(values))
+    return pa.table(cols, schema=KEYFRAMES_SCHEMA)
+
+
+@dataclass(frozen=True)
+class _VideoJob:
+    scene: str
+    video_id: str
+    file_name: str
+    path: str
+    gripper_id: int | None
+    t_ns: NDArray[np.int64]
+    imu_t_ns: NDArray[np.int64]
+    accel: FloatArray
+    gyro: FloatArray
+    csv_path: str
+
+
+def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8] | None,
+                  cfg: SlamConfig) -> tuple[pa.Table, dict[str, object]]:
+    t_start = time.perf_counter()
+    cv2.setNumThreads(1)
+    sm = load_map(Path(map_dir))
+    index = MapIndex(sm)
+    extractor = SiftExtractor(image_mask(sm.intrinsics, mask_excluded), max_features=cfg.mapping.max_features)
+    n = len(job.t_ns)
+    vis = localize_frames(iter_frames(job.path), sm, index, extractor, cfg.localize)
+    reason = None
+    if len(vis) != n:
+        reason = f"decoded {len(vis)} frames, the frames table has {n}"
+        vis = (vis + [None] * n)[:n] if len(vis) < n else vis[:n]  # type: ignore[list-item]
+    visual = [v.T_world_cam if v is not None else None for v in vis]
+    res = smooth_video(job.t_ns, visual, job.imu_t_ns, job.accel, job.gyro, sm.gravity_world, cfg.smooth)
+    T_cam = res.T_world_cam
+    T_tcp = T_cam @ cfg.gripper.T_cam_tcp
+    cols: dict[str, object] = {
+        "scene": [job.scene] * n, "video_id": [job.video_id] * n, "gripper_id": [job.gripper_id] * n,
+        "frame_idx": np.arange(n, dtype=np.int32), "t_ns": job.t_ns, "state": res.state,
+    }
+    lost = np.array([s == "lost" for s in res.state])
+    for prefix, T in (("tcp", T_tcp), ("cam", T_cam)):
+        for name, values in se3.pose_columns(prefix, np.where(lost[:, None, None], 0.0, T)).items():
+            cols[name] = pa.array(values, pa.float64(), mask=lost)
+    cols["n_inliers"] = np.array([v.n_inliers if v is not None else 0 for v in vis], dtype=np.int32)
+    cols["reproj_px"] = pa.array([v.reproj_px if v is not None else None for v in vis], pa.float32())
+    table = pa.table(cols, schema=TRAJECTORIES_SCHEMA)
+    keyframes = np.array([bool(v.relocalized) if v is not None else False for v in vis])
+    write_text_atomic(Path(job.csv_path), umi_camera_trajectory_csv(job.t_ns, res.state, T_cam, keyframes))
+    counts = {s: res.state.count(s) for s in ("tracked", "inertial", "lost")}
+    outliers = int(sum(1 for T in visual if T is not None) - res.visual_used.sum())
+    row: dict[str, object] = {
+        "scene": job.scene, "video_id": job.video_id, "file_name": job.file_name, "gripper_id": job.gripper_id,
+        "status": "ok" if counts["tracked"] else "failed",
+        "reason": reason if counts["tracked"] else (reason or "no frame could be localized in the map"),
+        "n_frames": n, **counts, "kept_fraction": (counts["tracked"] + counts["inertial"]) / max(n, 1),
+        "visual_outliers": outliers, "seconds": time.perf_counter() - t_start, "csv_path": job.csv_path,
+    }
+    return table, row
+
+
+def umi_camera_trajectory_csv(t_ns: NDArray[np.int64], states: list[str], T_world_cam: FloatArray,
+                              keyframes: NDArray[np.bool_]) -> str:
+    """UMI's ``camera_trajectory.csv``: ``frame_idx,timestamp,state,is_lost,is_keyframe,x,y,z,q_x,q_y,q_z,q_w``.
+
+    ``timestamp`` in seconds from the first frame; ``state`` as ORB-SLAM3 numbers it (2 OK,
+    3 recently lost = bridged by the IMU, 4 lost); lost frames have empty pose fields."""
+    buf = io.StringIO()
+    buf.write("frame_idx,timestamp,state,is_lost,is_keyframe,x,y,z,q_x,q_y,q_z,q_w\n")
+    t = (np.asarray(t_ns, dtype=np.int64) - int(t_ns[0])) * 1e-9 if len(t_ns) else np.zeros(0)
+    for k, s in enumerate(states):
+        lost = s == "lost"
+        head = f"{k},{t[k]:.6f},{UMI_STATE[s]},{str(lost).lower()},{str(bool(keyframes[k])).lower()}"
+        if lost:
+            buf.write(head + ",,,,,,,\n")
+            continue
+        p = se3.to_pose7(T_world_cam[k])  # x y z qw qx qy qz
+        buf.write(head + "," + ",".join(f"{v:.9f}" for v in (*p[:3], p[4], p[5], p[6], p[3])) + "\n")
+    return buf.getvalue()
+
+
+def localize_scene(
+    scene: str,
+    scene_dir: Path,
+    videos: pa.Table,
+    frames: pa.Table,
+    imu: pa.Table,
+    map_summary: pa.Table,
+    csv_dir: Path,
+    *,
+    config: SlamConfig | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, pa.Table]:
+    """Every ok demo video of the scene localized in its map (``trajectories``, ``localization``)."""
+    cfg = config or SlamConfig()
+    ms = map_summary.to_pylist()[0]
+    demos = [r for r in videos.to_pylist() if r["status"] == "ok" and r["role"] == "demo" and r["n_frames"]]
+    jobs: list[_VideoJob] = []
+    for r in demos:
+        fr = _rows_of(frames, r["video_id"]).sort_by("frame_idx")
+        im = _rows_of(imu, r["video_id"]).sort_by("t_ns")
+        jobs.append(_VideoJob(
+            scene, r["video_id"], r["file_name"], str(r["path"]),
+            None if r["gripper_id"] is None else int(r["gripper_id"]),
+            fr.column("t_ns").to_numpy().astype(np.int64), im.column("t_ns").to_numpy().astype(np.int64),
+            np.column_stack([im.column(c).to_numpy() for c in ("ax", "ay", "az")]).reshape(-1, 3),
+            np.column_stack([im.column(c).to_numpy() for c in ("gx", "gy", "gz")]).reshape(-1, 3),
+            str(Path(csv_dir) / f"{Path(r['file_name']).stem}_camera_trajectory.csv"),
+        ))
+    tables: list[pa.Table] = []
+    rows: list[dict[str, object]] = []
+    if ms["status"] != "ok":
+        for j in jobs:
+            t, row = _all_lost(j, f"the scene has no map: {ms['reason']}")
+            tables.append(t)
+            rows.append(row)
+    else:
+        excluded, _ = load_slam_mask(scene_dir)
+        results: dict[str, tuple[pa.Table, dict[str, object]]] = {}
+        if cfg.workers > 1 and len(jobs) > 1:
+            with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn")) as ex:
+                futs = {ex.submit(_localize_one, j, ms["map_dir"], excluded, cfg): j for j in jobs}
+                for f in futs:
+                    j = futs[f]
+                    results[j.video_id] = _guarded(f.result, j)
+                    if progress is not None:
+                        progress(j.video_id, len(results), len(jobs))
+        else:
+            for j in jobs:
+                results[j.video_id] = _guarded(lambda j=j: _localize_one(j, ms["map_dir"], excluded, cfg), j)
+                if progress is not None:
+                    progress(j.video_id, len(results), len(jobs))
+        for j in jobs:
+            t, row = results[j.video_id]
+            tables.append(t)
+            rows.append(row)
+    traj = pa.concat_tables(tables) if tables else TRAJECTORIES_SCHEMA.empty_table()
+    return {"trajectories": traj, "localization": pa.Table.from_pylist(rows, schema=LOCALIZATION_SCHEMA)}
+
+
+def _guarded(call: Callable[[], tuple[pa.Table, dict[str, object]]], job: _VideoJob) -> tuple[pa.Table, dict[str, object]]:
+    """A video that fails to localize becomes all-lost rows with the reason; the rest go on."""
+    try:
+        return call()
+    except Exception as e:  # noqa: BLE001 - one bad video must not stop the scene
+        log.warning("%s: localization failed: %s", job.file_name, e)
+        return _all_lost(job, f"{job.file_name}: {type(e).__name__}: {e}")
+
+
+def _all_lost(job: _VideoJob, reason: str) -> tuple[pa.Table, dict[str, object]]:
+    n = len(job.t_ns)
+    cols: dict[str, object] = {
+        "scene": [job.scene] * n, "video_id": [job.video_id] * n, "gripper_id": [job.gripper_id] * n,
+        "frame_idx": np.arange(n, dtype=np.int32), "t_ns": job.t_ns, "state": ["lost"] * n,
+    }
+    for name in se3.pose_column_names("tcp") + se3.pose_column_names("cam"):
+        cols[name] = pa.nulls(n, pa.float64())
+    cols["n_inliers"] = np.zeros(n, np.int32)
+    cols["reproj_px"] = pa.nulls(n, pa.float32())
+    row: dict[str, object] = {
+        "scene": job.scene, "video_id": job.video_id, "file_name": job.file_name, "gripper_id": job.gripper_id,
+        "status": "failed", "reason": reason, "n_frames": n, "tracked": 0, "inertial": 0, "lost": n,
+        "kept_fraction": 0.0, "visual_outliers": 0, "seconds": 0.0, "csv_path": None,
+    }
+    return pa.table(cols, schema=TRAJECTORIES_SCHEMA), row
