@@ -4,6 +4,7 @@ import pyarrow as pa
 from dagster import AssetCheckResult, AssetCheckSeverity, AssetIn, asset_check
 
 from pipelines.assets.ingest import raw_videos, video_timestamps
+from pipelines.assets.slam import localized_trajectories, scene_map
 
 
 @asset_check(asset=raw_videos, description="Every raw file could be read (hashes computed).")
@@ -46,4 +47,41 @@ def scene_is_usable(video_timestamps: dict[str, pa.Table]) -> AssetCheckResult:
     )
 
 
-CHECKS = [raw_videos_readable, videos_accounted_for, scene_is_usable]
+MAX_MAP_REPROJECTION_PX = 1.5
+MAX_GRAVITY_ANGLE_DEG = 3.0
+MIN_KEPT_FRACTION = 0.98
+
+
+@asset_check(asset=scene_map, description=f"The map was built; mean reprojection error <= {MAX_MAP_REPROJECTION_PX} px.")
+def map_reprojection_error(scene_map: dict[str, pa.Table]) -> AssetCheckResult:
+    s = scene_map["map_summary"].to_pylist()[0]
+    err = s["reprojection_px"]
+    passed = s["status"] == "ok" and err is not None and err <= MAX_MAP_REPROJECTION_PX
+    return AssetCheckResult(passed=passed, severity=AssetCheckSeverity.ERROR, metadata={
+        "status": s["status"], "reason": s["reason"] or "", "reprojection_px": float(err or -1)})
+
+
+@asset_check(asset=scene_map, description=f"The table tag's z and measured gravity agree within {MAX_GRAVITY_ANGLE_DEG} deg.")
+def map_gravity_angle(scene_map: dict[str, pa.Table]) -> AssetCheckResult:
+    s = scene_map["map_summary"].to_pylist()[0]
+    angle = s["gravity_angle_deg"]
+    return AssetCheckResult(
+        passed=angle is not None and angle <= MAX_GRAVITY_ANGLE_DEG, severity=AssetCheckSeverity.WARN,
+        metadata={"gravity_angle_deg": float(angle if angle is not None else -1),
+                  "note": "no still keyframe to measure gravity" if angle is None else ""})
+
+
+@asset_check(asset=localized_trajectories,
+             description=f"At least {MIN_KEPT_FRACTION:.0%} of demo frames are tracked or bridged by the IMU.")
+def frames_kept(localized_trajectories: dict[str, pa.Table]) -> AssetCheckResult:
+    states = localized_trajectories["trajectories"].column("state").to_pylist()
+    kept = (states.count("tracked") + states.count("inertial")) / max(len(states), 1)
+    worst = sorted(localized_trajectories["localization"].to_pylist(), key=lambda r: r["kept_fraction"])[:1]
+    return AssetCheckResult(passed=bool(states) and kept >= MIN_KEPT_FRACTION, severity=AssetCheckSeverity.WARN,
+                            metadata={"kept_fraction": kept, "frames": len(states),
+                                      "worst_video": f"{worst[0]['file_name']}: {worst[0]['kept_fraction']:.1%}"
+                                      if worst else ""})
+
+
+CHECKS = [raw_videos_readable, videos_accounted_for, scene_is_usable, map_reprojection_error, map_gravity_angle,
+          frames_kept]

@@ -4,7 +4,7 @@ from dagster import AssetSelection, define_asset_job
 
 scene_job = define_asset_job(
     "scene_job",
-    selection=AssetSelection.groups("ingest", "markers"),
+    selection=AssetSelection.groups("ingest", "markers", "slam"),
     description="Materialize every per-scene asset of one scene.",
 )
 catalog_job = define_asset_job(

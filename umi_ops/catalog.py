@@ -27,6 +27,10 @@ VIEWS: dict[str, tuple[str, str | None]] = {
     "tag_detections": ("tag_detections", None),
     "gripper_calibrations": ("gripper_calibration", "gripper_calibrations"),
     "gripper_widths": ("gripper_calibration", "widths"),
+    "scene_maps": ("scene_map", "map_summary"),
+    "map_keyframes": ("scene_map", "keyframes"),
+    "trajectories": ("localized_trajectories", "trajectories"),
+    "localization": ("localized_trajectories", "localization"),
 }
 
 

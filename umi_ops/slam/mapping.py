@@ -100,6 +100,11 @@ class SceneMap:
     def n_points(self) -> int:
         return int(self.reconstruction.num_points3D())
 
+    def points_xyz(self) -> FloatArray:
+        """(N,3) world coordinates of the map points."""
+        pts = [p.xyz for p in self.reconstruction.points3D.values()]
+        return np.array(pts, dtype=np.float64).reshape(-1, 3)
+
     @property
     def mean_reprojection_px(self) -> float:
         return float(self.reconstruction.compute_mean_reprojection_error())

@@ -37,7 +37,7 @@ from umi_ops.slam.smoother import SmoothOptions, smooth_video
 
 __all__ = [
     "KEYFRAMES_SCHEMA", "LOCALIZATION_SCHEMA", "MAP_SUMMARY_SCHEMA", "SlamConfig", "TRAJECTORIES_SCHEMA",
-    "load_slam_mask", "localize_scene", "map_scene", "umi_camera_trajectory_csv",
+    "load_slam_mask", "localize_scene", "map_scene", "scene_pictures", "umi_camera_trajectory_csv",
 ]
 
 log = logging.getLogger(__name__)
@@ -156,7 +156,7 @@ def _accel_lookup(imu: pa.Table, frames: pa.Table) -> Callable[[str, int], Float
         if sel.sum() < 5:
             return None
         f = a[sel].mean(axis=0)
-        still = np.linalg.norm(g[sel], axis=1).max() < 0.3 and abs(np.linalg.norm(f) - 9.81) < 0.3
+        still = np.linalg.norm(g[sel], axis=1).max() < 0.5 and abs(np.linalg.norm(f) - 9.81) < 0.5
         return f if still else None
 
     return at
@@ -264,7 +264,7 @@ def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8]
     }
     lost = np.array([s == "lost" for s in res.state])
     for prefix, T in (("tcp", T_tcp), ("cam", T_cam)):
-        for name, values in se3.pose_columns(prefix, np.where(lost[:, None, None], 0.0, T)).items():
+        for name, values in se3.pose_columns(prefix, np.where(lost[:, None, None], np.eye(4), T)).items():
             cols[name] = pa.array(values, pa.float64(), mask=lost)
     cols["n_inliers"] = np.array([v.n_inliers if v is not None else 0 for v in vis], dtype=np.int32)
     cols["reproj_px"] = pa.array([v.reproj_px if v is not None else None for v in vis], pa.float32())
@@ -387,3 +387,31 @@ def _all_lost(job: _VideoJob, reason: str) -> tuple[pa.Table, dict[str, object]]
         "kept_fraction": 0.0, "visual_outliers": 0, "seconds": 0.0, "csv_path": None,
     }
     return pa.table(cols, schema=TRAJECTORIES_SCHEMA), row
+
+
+def scene_pictures(scene: str, scene_dir: Path, pictures_dir: Path, videos: pa.Table,
+                   scene_map: dict[str, pa.Table], trajectories: pa.Table,
+                   tags: TagConfig | None = None) -> dict[str, Path]:
+    """``map``: the map from above with every TCP path; ``errors`` (virtual sessions only, from
+    ``ground_truth/``): each video's error over time."""
+    from umi_ops.slam.evaluate import trajectory_errors
+    from umi_ops.slam.pictures import error_picture, map_picture
+
+    tags = tags or TagConfig()
+    out: dict[str, Path] = {}
+    ms = scene_map["map_summary"].to_pylist()[0]
+    points = np.zeros((0, 3))
+    if ms["status"] == "ok":
+        try:
+            points = load_map(Path(ms["map_dir"])).points_xyz()
+        except (FileNotFoundError, ValueError):
+            points = np.zeros((0, 3))
+    out["map"] = map_picture(pictures_dir / f"{scene}_map.png", points, scene_map["keyframes"], trajectories,
+                             tags.table_tag_size, f"scene {scene}: map and demonstrations (top view)")
+    errors = trajectory_errors(scene_dir, videos, trajectories)
+    if errors:
+        fps = [r["fps"] for r in videos.to_pylist() if r["role"] == "demo" and r["fps"]]
+        out["errors"] = error_picture(pictures_dir / f"{scene}_slam_errors.png", errors,
+                                      float(fps[0]) if fps else 30.0,
+                                      f"scene {scene}: TCP error against ground truth (no alignment)")
+    return out

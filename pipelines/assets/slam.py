@@ -1,0 +1,76 @@
+"""SLAM assets: ``scene_map`` (metric map from the mapping video) and ``localized_trajectories``
+(every demo frame in the map's world frame, visual-inertial)."""
+
+import pyarrow as pa
+from dagster import AssetExecutionContext, MetadataValue, Output, asset
+
+from pipelines.metadata import markdown_counts, table_metadata
+from pipelines.partitions import scenes_partitions
+from pipelines.resources import UmiData
+
+
+@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io")
+def scene_map(
+    context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table]
+) -> Output[dict[str, pa.Table]]:
+    """COLMAP map of the scene from its mapping video, in the table tag's metric world frame."""
+    from umi_ops.slam.stage import map_scene
+
+    scene = context.partition_key
+    map_dir = umi.path / "artifacts" / "scene_map" / scene / "map"
+    tmp = umi.path / "tmp"
+    tmp.mkdir(parents=True, exist_ok=True)
+    vt = video_timestamps
+    out = map_scene(scene, umi.scene_dir(scene), vt["videos"], vt["frames"], vt["imu"], map_dir, work_root=tmp,
+                    progress=lambda m: context.log.info(f"{scene}: {m}"))
+    s = out["map_summary"].to_pylist()[0]
+    if s["status"] != "ok":
+        context.log.error(f"{scene}: mapping failed: {s['reason']}")
+    else:
+        context.log.info(f"{scene}: map with {s['n_registered']}/{s['n_keyframes']} keyframes, {s['n_points']} points, "
+                         f"{s['reprojection_px']:.2f} px, gravity angle {s['gravity_angle_deg']}")
+    facts = [(k, str(s[k])) for k in ("status", "reason", "n_keyframes", "n_registered", "n_points", "reprojection_px",
+                                      "tag_views", "tag_reprojection_px", "gravity_angle_deg", "seconds")]
+    return Output(out, metadata={
+        **table_metadata("map_summary", out["map_summary"]),
+        **table_metadata("keyframes", out["keyframes"]),
+        "status": s["status"], "reason": s["reason"] or "",
+        "map_dir": MetadataValue.path(str(map_dir)),
+        "summary": markdown_counts(f"scene {scene}: map", facts, ("fact", "value")),
+    })
+
+
+@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io")
+def localized_trajectories(
+    context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table],
+    scene_map: dict[str, pa.Table],
+) -> Output[dict[str, pa.Table]]:
+    """Every demo frame's camera and TCP pose in the world frame, with its state (tracked/inertial/lost)."""
+    from umi_ops.slam.stage import localize_scene, scene_pictures
+
+    scene = context.partition_key
+    vt = video_timestamps
+    folder = umi.path / "artifacts" / "localized_trajectories" / scene
+    out = localize_scene(scene, umi.scene_dir(scene), vt["videos"], vt["frames"], vt["imu"], scene_map["map_summary"],
+                         folder / "camera_trajectories",
+                         progress=lambda v, d, n: context.log.info(f"{scene}: localized {v} ({d}/{n} videos)"))
+    loc = out["localization"]
+    for r in loc.to_pylist():
+        msg = (f"{r['file_name']}: {r['tracked']} tracked, {r['inertial']} inertial, {r['lost']} lost "
+               f"({r['kept_fraction']:.1%} kept, {r['seconds']:.1f} s)" + (f" - {r['reason']}" if r["reason"] else ""))
+        (context.log.info if r["status"] == "ok" else context.log.warning)(msg)
+    pictures = scene_pictures(scene, umi.scene_dir(scene), umi.path / "artifacts" / "pictures", vt["videos"],
+                              scene_map, out["trajectories"])
+    states = out["trajectories"].column("state").to_pylist()
+    meta = {
+        **table_metadata("trajectories", out["trajectories"]),
+        **table_metadata("localization", loc),
+        "dagster/row_count": out["trajectories"].num_rows,
+        "kept_fraction": (states.count("tracked") + states.count("inertial")) / max(len(states), 1),
+        "summary": markdown_counts(f"scene {scene}: demo frames", [(s, str(states.count(s))) for s in
+                                   ("tracked", "inertial", "lost")], ("state", "frames")),
+    }
+    for name, p in pictures.items():
+        meta[f"{name}_picture"] = MetadataValue.path(str(p))
+        meta[f"{name}_preview"] = MetadataValue.md(f"![{name}]({p.as_uri()})")
+    return Output(out, metadata=meta)
