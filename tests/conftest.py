@@ -54,3 +54,12 @@ def tiny_bimanual(tmp_path_factory: pytest.TempPathFactory):
 
     root = tmp_path_factory.mktemp("umi_data_bi")
     return synthesize(tiny_config(root, task="box_lift", scene="tiny_bi", grippers=2, workers=2, mapping_s=3.0))
+
+
+@pytest.fixture(scope="session")
+def slam_session(tmp_path_factory: pytest.TempPathFactory):
+    """A 1-gripper session at 320x240 (the smallest the SLAM stage maps reliably): 6 s mapping, one demo."""
+    from umi_ops.sim.session import synthesize
+
+    root = tmp_path_factory.mktemp("umi_data_slam")
+    return synthesize(tiny_config(root, scene="slam", width=320, height=240, mapping_s=6.0, workers=2))

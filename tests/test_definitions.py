@@ -39,7 +39,8 @@ def test_definitions_hold_jobs_sensors_and_checks() -> None:
     assert {j.name for j in defs.resolve_all_job_defs()} >= {"scene_job", "catalog_job"}
     assert {s.name for s in defs.sensors or []} == {"scene_folder_sensor", "catalog_after_scene_run"}
     checks = {k.name for k in defs.resolve_asset_graph().asset_check_keys}
-    assert checks == {"raw_videos_readable", "videos_accounted_for", "scene_is_usable"}
+    assert checks == {"raw_videos_readable", "videos_accounted_for", "scene_is_usable", "map_reprojection_error",
+                      "map_gravity_angle", "frames_kept"}
 
 
 def test_raw_videos_registry(tiny_session) -> None:

@@ -30,7 +30,7 @@ def scene_map(
         context.log.info(f"{scene}: map with {s['n_registered']}/{s['n_keyframes']} keyframes, {s['n_points']} points, "
                          f"{s['reprojection_px']:.2f} px, gravity angle {s['gravity_angle_deg']}")
     facts = [(k, str(s[k])) for k in ("status", "reason", "n_keyframes", "n_registered", "n_points", "reprojection_px",
-                                      "tag_views", "tag_reprojection_px", "gravity_angle_deg", "seconds")]
+                                      "tag_views", "tag_reprojection_px", "gravity_angle_deg")]
     return Output(out, metadata={
         **table_metadata("map_summary", out["map_summary"]),
         **table_metadata("keyframes", out["keyframes"]),
@@ -57,7 +57,7 @@ def localized_trajectories(
     loc = out["localization"]
     for r in loc.to_pylist():
         msg = (f"{r['file_name']}: {r['tracked']} tracked, {r['inertial']} inertial, {r['lost']} lost "
-               f"({r['kept_fraction']:.1%} kept, {r['seconds']:.1f} s)" + (f" - {r['reason']}" if r["reason"] else ""))
+               f"({r['kept_fraction']:.1%} kept)" + (f" - {r['reason']}" if r["reason"] else ""))
         (context.log.info if r["status"] == "ok" else context.log.warning)(msg)
     pictures = scene_pictures(scene, umi.scene_dir(scene), umi.path / "artifacts" / "pictures", vt["videos"],
                               scene_map, out["trajectories"])

@@ -56,7 +56,7 @@ class SiftExtractor:
     def __init__(self, mask: U8 | None, max_features: int = 2000, contrast: float = 0.015) -> None:
         self.mask = mask
         self.max_features = max_features
-        self._sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast)
+        self._sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast)  # type: ignore[attr-defined]
 
     def __call__(self, gray: U8) -> Features:
         kps, desc = self._sift.detectAndCompute(gray, self.mask)
@@ -78,7 +78,7 @@ def image_mask(intr: FisheyeIntrinsics, excluded: U8 | None = None, max_theta_de
     m = (theta < max_theta_deg).reshape(h, w).astype(np.uint8) * 255
     if excluded is not None:
         if excluded.shape != (h, w):
-            excluded = cv2.resize(excluded, (w, h), interpolation=cv2.INTER_NEAREST)
+            excluded = np.asarray(cv2.resize(excluded, (w, h), interpolation=cv2.INTER_NEAREST), dtype=np.uint8)
         m = np.where(excluded > 127, 0, m).astype(np.uint8)
     return m
 

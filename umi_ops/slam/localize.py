@@ -38,6 +38,8 @@ class LocalizeOptions:
     max_error_px: float = 2.5
     ratio: float = 0.85
     search_radius_px: float = 30.0
+    relocalize_every: int = 3  # while lost, try a global relocalization every this many frames
+    recover_frames: int = 15  # after a loss, first search around the last good pose this many frames
     near_keyframes: int = 6
     max_track_age: int = 12  # frames a KLT track may go without a descriptor match
     seed: int = 0
@@ -83,9 +85,8 @@ class MapIndex:
         self.axes = np.array([T[:3, 2] for T in self.kf_pose])
         self.all_desc = np.concatenate(self.kf_desc)
         self.all_pidx = np.concatenate(self.kf_pidx)
-        self.flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
-        self.flann.add([self.all_desc])
-        self.flann.train()
+        # Exact matching: FLANN's randomized trees would make relocalization non-deterministic.
+        self.matcher = cv2.BFMatcher(cv2.NORM_L2)
         scale = float(np.median(np.linalg.norm(self.centers - self.centers.mean(0), axis=1))) or 1.0
         self._scale = scale
 
@@ -175,10 +176,10 @@ def _guided_match(query: Features, T_pred: FloatArray, index: MapIndex, kfs: lis
 
 
 def _global_match(query: Features, index: MapIndex, ratio: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Matches between query keypoints and every map observation (approximate nearest neighbours)."""
+    """Matches between query keypoints and every map observation (exact nearest neighbours)."""
     if len(query) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    knn = index.flann.knnMatch(query.desc.astype(np.float32), k=6)
+    knn = index.matcher.knnMatch(query.desc.astype(np.float32), index.all_desc, k=6)
     n = len(query)
     cand = np.full((n, 6), -1, np.int64)
     dist = np.full((n, 6), np.inf)
@@ -207,7 +208,9 @@ def localize_frames(
     t_age = np.zeros(0, np.int64)
     T_prev: FloatArray | None = None
     T_prev2: FloatArray | None = None
+    T_last: FloatArray | None = None
     since_refresh = 0
+    since_lost = 0
     for frame_idx, gray in frames:
         # 1. Follow last frame's inlier points.
         if prev is not None and len(t_xy):
@@ -227,13 +230,24 @@ def localize_frames(
         # 3. Refresh with descriptor matches when due, thin, or lost.
         since_refresh += 1
         relocalized = False
-        if T_pred is None or since_refresh >= opts.refresh_every or len(t_xy) < opts.min_tracked:
+        lost_now = T_pred is None
+        since_lost = since_lost + 1 if lost_now else 0
+        # Shortly after a loss, search around the last good pose with a wider window.
+        recent = lost_now and T_last is not None and since_lost <= opts.recover_frames
+        if lost_now and not recent and since_lost > 1 and (since_lost - 1) % opts.relocalize_every != 0:
+            out.append(VisualPose(int(frame_idx), None, 0, float("nan"), False))
+            if progress is not None:
+                progress(int(frame_idx))
+            continue
+        if lost_now or since_refresh >= opts.refresh_every or len(t_xy) < opts.min_tracked:
             since_refresh = 0
             relocalized = True
             feats = extractor(gray)
-            if T_pred is not None:
-                kfs = index.near(T_pred, opts.near_keyframes)
-                rows, pts = _guided_match(feats, T_pred, index, kfs, solver, opts.search_radius_px, opts.ratio)
+            guess = T_pred if T_pred is not None else (T_last if recent else None)
+            if guess is not None:
+                kfs = index.near(guess, opts.near_keyframes)
+                radius = opts.search_radius_px * (1.0 if T_pred is not None else 3.0)
+                rows, pts = _guided_match(feats, guess, index, kfs, solver, radius, opts.ratio)
             else:
                 rows, pts = _global_match(feats, index, opts.ratio)
             if T_pred is None and len(rows) < opts.min_inliers:
@@ -246,8 +260,6 @@ def localize_frames(
             t_age = np.concatenate([np.zeros(len(pts), np.int64), t_age[fresh]])
         # 4. Pose.
         sol = solver.solve(t_xy, index.points[t_pid]) if len(t_xy) >= opts.min_inliers else None
-        if sol is None and not relocalized and T_pred is not None:
-            sol = None
         pose = None
         n_in, rms = 0, float("nan")
         if sol is not None:
@@ -264,6 +276,7 @@ def localize_frames(
             T_prev = T_prev2 = None
         else:
             T_prev2, T_prev = T_prev, pose
+            T_last = pose
         out.append(VisualPose(int(frame_idx), pose, n_in, rms, relocalized))
         if progress is not None:
             progress(int(frame_idx))

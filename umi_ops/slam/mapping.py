@@ -22,7 +22,7 @@ import json
 import logging
 import shutil
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -119,7 +119,7 @@ def colmap_camera(intr: FisheyeIntrinsics) -> pycolmap.Camera:
 
 
 def select_keyframes(
-    frames: Sequence[tuple[int, U8]] | object,
+    frames: Iterable[tuple[int, U8]],
     extractor: SiftExtractor,
     detector: TagDetector,
     video_id: str,
@@ -133,7 +133,7 @@ def select_keyframes(
     cur_pts: FloatArray | None = None
     prev: U8 | None = None
     width = 0
-    for frame_idx, gray in frames:  # type: ignore[attr-defined]
+    for frame_idx, gray in frames:
         width = gray.shape[1]
         take = prev is None
         if prev is not None and ref_pts is not None and cur_pts is not None and len(cur_pts):
@@ -183,7 +183,7 @@ def _triangulate(rays: list[FloatArray], centers: list[FloatArray]) -> FloatArra
         P = np.eye(3) - np.outer(d, d)
         A += P
         b += P @ c
-    return np.linalg.solve(A, b)
+    return np.asarray(np.linalg.solve(A, b), dtype=np.float64)
 
 
 def _umeyama(src: FloatArray, dst: FloatArray) -> tuple[float, FloatArray, FloatArray]:
@@ -294,7 +294,7 @@ def _gravity(
         f_world.append(R_wc @ f_cam)
     if not f_world:
         return None
-    return np.mean(f_world, axis=0)
+    return np.asarray(np.mean(f_world, axis=0), dtype=np.float64)
 
 
 def build_map(

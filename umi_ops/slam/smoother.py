@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import pairwise
 
 import gtsam
 import numpy as np
@@ -75,7 +76,7 @@ def frame_states(t_s: FloatArray, tracked: NDArray[np.bool_], max_bridge_s: floa
         return out
     for i in idx:
         out[int(i)] = "tracked"
-    for a, b in zip(idx[:-1], idx[1:], strict=True):
+    for a, b in pairwise(idx.tolist()):
         if b - a > 1 and t_s[b] - t_s[a] <= max_bridge_s:
             for k in range(a + 1, b):
                 out[k] = "inertial"
@@ -141,8 +142,8 @@ def smooth_video(
     if not tracked.any():
         return SmoothResult(np.full((n, 4, 4), np.nan), ["lost"] * n, tracked, np.zeros(3), np.zeros(3))
     t0 = int(t_ns[0])
-    t = (np.asarray(t_ns, dtype=np.int64) - t0) * 1e-9
-    ti = (np.asarray(imu_t_ns, dtype=np.int64) - t0) * 1e-9
+    t = ((np.asarray(t_ns, dtype=np.int64) - t0) * 1e-9).astype(np.float64)
+    ti = ((np.asarray(imu_t_ns, dtype=np.int64) - t0) * 1e-9).astype(np.float64)
     params = _params(gravity_world, opts.imu)
     init = _initial_poses(t, visual)
 
@@ -172,8 +173,9 @@ def smooth_video(
             else:
                 values.insert(V(k), result.atVector(V(k)))
                 values.insert(B(k), result.atConstantBias(B(k)))
-            if used[k]:
-                graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(visual[k]), pose_noise))
+            vk = visual[k]
+            if used[k] and vk is not None:
+                graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(vk), pose_noise))
             pim = pims[k]
             if k > 0 and pim is not None:
                 graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
@@ -188,11 +190,13 @@ def smooth_video(
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
         # Drop visual poses the IMU disagrees with, then solve once more.
         bad = []
-        for k in np.flatnonzero(used):
-            d = gtsam.Pose3(visual[k]).between(result.atPose3(X(int(k))))
+        for k in (int(i) for i in np.flatnonzero(used)):
+            vk = visual[k]
+            assert vk is not None
+            d = gtsam.Pose3(vk).between(result.atPose3(X(k)))
             r = np.abs(gtsam.Pose3.Logmap(d)) / np.array([opts.sigma_rot_rad] * 3 + [opts.sigma_pos_m] * 3)
             if r.max() > opts.outlier_sigmas:
-                bad.append(int(k))
+                bad.append(k)
         if not bad:
             break
         used[bad] = False

@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -31,13 +32,21 @@ from umi_ops.artifacts import write_text_atomic
 from umi_ops.config import GripperGeometry, TagConfig
 from umi_ops.markers.stage import scene_intrinsics
 from umi_ops.slam.features import SiftExtractor, image_mask, iter_frames
-from umi_ops.slam.localize import LocalizeOptions, MapIndex, localize_frames
+from umi_ops.slam.localize import LocalizeOptions, MapIndex, VisualPose, localize_frames
 from umi_ops.slam.mapping import MapOptions, MappingError, build_map, load_map
 from umi_ops.slam.smoother import SmoothOptions, smooth_video
 
 __all__ = [
-    "KEYFRAMES_SCHEMA", "LOCALIZATION_SCHEMA", "MAP_SUMMARY_SCHEMA", "SlamConfig", "TRAJECTORIES_SCHEMA",
-    "load_slam_mask", "localize_scene", "map_scene", "scene_pictures", "umi_camera_trajectory_csv",
+    "KEYFRAMES_SCHEMA",
+    "LOCALIZATION_SCHEMA",
+    "MAP_SUMMARY_SCHEMA",
+    "TRAJECTORIES_SCHEMA",
+    "SlamConfig",
+    "load_slam_mask",
+    "localize_scene",
+    "map_scene",
+    "scene_pictures",
+    "umi_camera_trajectory_csv",
 ]
 
 log = logging.getLogger(__name__)
@@ -58,7 +67,6 @@ MAP_SUMMARY_SCHEMA = pa.schema([
     pa.field("scale_confidence", pa.float64()),  # 1 - relative scale uncertainty from the tag fit
     pa.field("gravity_angle_deg", pa.float64()),
     pa.field("map_dir", pa.string()),
-    pa.field("seconds", pa.float64()),
 ])
 
 KEYFRAMES_SCHEMA = pa.schema([
@@ -98,7 +106,6 @@ LOCALIZATION_SCHEMA = pa.schema([
     pa.field("lost", pa.int32(), nullable=False),
     pa.field("kept_fraction", pa.float64(), nullable=False),
     pa.field("visual_outliers", pa.int32(), nullable=False),
-    pa.field("seconds", pa.float64(), nullable=False),
     pa.field("csv_path", pa.string()),
 ])
 
@@ -127,7 +134,7 @@ def load_slam_mask(scene_dir: Path) -> tuple[NDArray[np.uint8] | None, str]:
             m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
             if m is None:
                 raise ValueError(f"{p}: not a readable image")
-            return m, str(p)
+            return np.asarray(m, dtype=np.uint8), str(p)
     return None, "none (only the fisheye image circle is used)"
 
 
@@ -201,7 +208,7 @@ def map_scene(
                 tag_reprojection_px=sm.tag_residual_px, scale_confidence=1.0 - sm.scale_spread,
                 gravity_angle_deg=sm.gravity_angle_deg)
             keyframes = _keyframes_table(scene, sm)
-    summary["seconds"] = time.perf_counter() - t_start
+    log.info("%s: mapping took %.1f s", scene, time.perf_counter() - t_start)
     return {"map_summary": pa.Table.from_pylist([summary], schema=MAP_SUMMARY_SCHEMA), "keyframes": keyframes}
 
 
@@ -243,17 +250,17 @@ class _VideoJob:
 
 def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8] | None,
                   cfg: SlamConfig) -> tuple[pa.Table, dict[str, object]]:
-    t_start = time.perf_counter()
     cv2.setNumThreads(1)
     sm = load_map(Path(map_dir))
     index = MapIndex(sm)
     extractor = SiftExtractor(image_mask(sm.intrinsics, mask_excluded), max_features=cfg.mapping.max_features)
     n = len(job.t_ns)
-    vis = localize_frames(iter_frames(job.path), sm, index, extractor, cfg.localize)
+    found = localize_frames(iter_frames(job.path), sm, index, extractor, cfg.localize)
     reason = None
-    if len(vis) != n:
-        reason = f"decoded {len(vis)} frames, the frames table has {n}"
-        vis = (vis + [None] * n)[:n] if len(vis) < n else vis[:n]  # type: ignore[list-item]
+    vis: list[VisualPose | None] = list(found[:n])
+    if len(found) != n:
+        reason = f"decoded {len(found)} frames, the frames table has {n}"
+        vis += [None] * (n - len(vis))
     visual = [v.T_world_cam if v is not None else None for v in vis]
     res = smooth_video(job.t_ns, visual, job.imu_t_ns, job.accel, job.gyro, sm.gravity_world, cfg.smooth)
     T_cam = res.T_world_cam
@@ -267,7 +274,8 @@ def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8]
         for name, values in se3.pose_columns(prefix, np.where(lost[:, None, None], np.eye(4), T)).items():
             cols[name] = pa.array(values, pa.float64(), mask=lost)
     cols["n_inliers"] = np.array([v.n_inliers if v is not None else 0 for v in vis], dtype=np.int32)
-    cols["reproj_px"] = pa.array([v.reproj_px if v is not None else None for v in vis], pa.float32())
+    cols["reproj_px"] = pa.array([v.reproj_px if v is not None and np.isfinite(v.reproj_px) else None for v in vis],
+                                 pa.float32())
     table = pa.table(cols, schema=TRAJECTORIES_SCHEMA)
     keyframes = np.array([bool(v.relocalized) if v is not None else False for v in vis])
     write_text_atomic(Path(job.csv_path), umi_camera_trajectory_csv(job.t_ns, res.state, T_cam, keyframes))
@@ -278,7 +286,7 @@ def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8]
         "status": "ok" if counts["tracked"] else "failed",
         "reason": reason if counts["tracked"] else (reason or "no frame could be localized in the map"),
         "n_frames": n, **counts, "kept_fraction": (counts["tracked"] + counts["inertial"]) / max(n, 1),
-        "visual_outliers": outliers, "seconds": time.perf_counter() - t_start, "csv_path": job.csv_path,
+        "visual_outliers": outliers, "csv_path": job.csv_path,
     }
     return table, row
 
@@ -344,14 +352,13 @@ def localize_scene(
         if cfg.workers > 1 and len(jobs) > 1:
             with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn")) as ex:
                 futs = {ex.submit(_localize_one, j, ms["map_dir"], excluded, cfg): j for j in jobs}
-                for f in futs:
-                    j = futs[f]
+                for f, j in futs.items():
                     results[j.video_id] = _guarded(f.result, j)
                     if progress is not None:
                         progress(j.video_id, len(results), len(jobs))
         else:
             for j in jobs:
-                results[j.video_id] = _guarded(lambda j=j: _localize_one(j, ms["map_dir"], excluded, cfg), j)
+                results[j.video_id] = _guarded(partial(_localize_one, j, ms["map_dir"], excluded, cfg), j)
                 if progress is not None:
                     progress(j.video_id, len(results), len(jobs))
         for j in jobs:
@@ -384,7 +391,7 @@ def _all_lost(job: _VideoJob, reason: str) -> tuple[pa.Table, dict[str, object]]
     row: dict[str, object] = {
         "scene": job.scene, "video_id": job.video_id, "file_name": job.file_name, "gripper_id": job.gripper_id,
         "status": "failed", "reason": reason, "n_frames": n, "tracked": 0, "inertial": 0, "lost": n,
-        "kept_fraction": 0.0, "visual_outliers": 0, "seconds": 0.0, "csv_path": None,
+        "kept_fraction": 0.0, "visual_outliers": 0, "csv_path": None,
     }
     return pa.table(cols, schema=TRAJECTORIES_SCHEMA), row
 

@@ -1,0 +1,101 @@
+"""SLAM pieces on synthetic data: states, the UMI CSV layout, the inertial smoother."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from umi_ops import se3
+from umi_ops.slam.smoother import frame_states, smooth_video
+from umi_ops.slam.stage import umi_camera_trajectory_csv
+
+
+def test_frame_states_bridge_short_gaps_only() -> None:
+    t = np.arange(100) / 30.0
+    tracked = np.ones(100, dtype=bool)
+    tracked[:5] = False  # 0.17 s before the first tracked frame: bridged
+    tracked[20:29] = False  # 0.3 s gap: bridged
+    tracked[40:90] = False  # 1.7 s gap: lost
+    tracked[95:] = False  # 0.17 s after the last: bridged
+    s = frame_states(t, tracked, max_bridge_s=1.0, max_edge_s=0.25)
+    assert s[:5] == ["inertial"] * 5
+    assert s[20:29] == ["inertial"] * 9
+    assert s[40:90] == ["lost"] * 50
+    assert s[95:] == ["inertial"] * 5
+    assert s[10] == "tracked"
+    assert frame_states(t, np.zeros(100, dtype=bool), 1.0, 0.25) == ["lost"] * 100
+
+
+def test_umi_csv_layout() -> None:
+    T = np.stack([se3.make_T(Rotation.from_rotvec([0, 0, 0.1 * k]), np.array([k, 2.0, 3.0])) for k in range(3)])
+    text = umi_camera_trajectory_csv(np.array([0, 33_366_667, 66_733_333]), ["tracked", "inertial", "lost"], T,
+                                     np.array([True, False, False]))
+    lines = text.strip().split("\n")
+    assert lines[0] == "frame_idx,timestamp,state,is_lost,is_keyframe,x,y,z,q_x,q_y,q_z,q_w"
+    f = lines[1].split(",")
+    assert f[:5] == ["0", "0.000000", "2", "false", "true"] and float(f[5]) == 0.0 and float(f[11]) == 1.0
+    f = lines[2].split(",")
+    q = Rotation.from_rotvec([0, 0, 0.1]).as_quat()  # x y z w
+    assert f[2] == "3" and np.allclose([float(v) for v in f[8:12]], q, atol=1e-8)
+    assert lines[3].split(",")[2:4] == ["4", "true"] and lines[3].endswith(",,,,,,,")
+
+
+def _circle(t: np.ndarray) -> np.ndarray:
+    """A camera moving on a 10 cm circle while yawing: poses (N,4,4)."""
+    w = 1.5
+    out = []
+    for s in t:
+        R = Rotation.from_euler("zyx", [0.5 * np.sin(w * s), 0.2 * np.sin(2 * w * s), 0.1]).as_matrix()
+        out.append(se3.make_T(R, np.array([0.1 * np.cos(w * s), 0.1 * np.sin(w * s), 0.3 + 0.02 * np.sin(3 * s)])))
+    return np.array(out)
+
+
+def _imu(t: np.ndarray, g: np.ndarray, bias_g: np.ndarray, bias_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ideal specific force and angular rate (camera frame) by finite differences of _circle."""
+    h = 1e-4
+    acc, gyr = [], []
+    for s in t:
+        T0, T1, T2 = _circle(np.array([s - h, s, s + h]))
+        a_w = (T2[:3, 3] - 2 * T1[:3, 3] + T0[:3, 3]) / h**2
+        R = T1[:3, :3]
+        acc.append(R.T @ (a_w - g) + bias_a)
+        dR = T1[:3, :3].T @ T2[:3, :3]
+        gyr.append(Rotation.from_matrix(dR).as_rotvec() / h + bias_g)
+    return np.array(acc), np.array(gyr)
+
+
+def test_smoother_bridges_a_gap_with_the_imu() -> None:
+    rng = np.random.default_rng(0)
+    fps = 30.0
+    t = np.arange(150) / fps
+    T_true = _circle(t)
+    g = np.array([0.0, 0.0, -9.80665])
+    ti = np.arange(-0.05, t[-1] + 0.05, 1 / 200.0)
+    acc, gyr = _imu(ti, g, np.array([0.003, -0.002, 0.001]), np.array([0.02, -0.03, 0.01]))
+    acc += rng.normal(0, 0.017 * np.sqrt(200), acc.shape)
+    gyr += rng.normal(0, 0.0015 * np.sqrt(200), gyr.shape)
+    visual: list[np.ndarray | None] = []
+    for k, T in enumerate(T_true):
+        noisy = T.copy()
+        noisy[:3, 3] += rng.normal(0, 0.001, 3)
+        noisy[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.002, 3)).as_matrix() @ T[:3, :3]
+        visual.append(None if 60 <= k < 69 else noisy)  # a 0.3 s stretch without vision
+    visual[100] = se3.make_T(np.eye(3), np.array([1.0, 1.0, 1.0]))  # a gross visual outlier
+    t_ns = (t * 1e9).astype(np.int64)
+    res = smooth_video(t_ns, visual, (ti * 1e9).astype(np.int64), acc, gyr, g)
+    assert res.state[60:69] == ["inertial"] * 9
+    assert res.state[100] == "inertial" and not res.visual_used[100]
+    assert res.state.count("tracked") == 150 - 10
+    gap_err = np.linalg.norm(res.T_world_cam[60:69, :3, 3] - T_true[60:69, :3, 3], axis=1)
+    assert gap_err.max() < 0.005
+    all_err = np.linalg.norm(res.T_world_cam[:, :3, 3] - T_true[:, :3, 3], axis=1)
+    assert all_err.mean() < 0.001  # smoothing beats the 1.7 mm (3D) visual noise
+
+
+def test_smoother_without_any_visual_pose_is_all_lost() -> None:
+    t_ns = np.arange(10, dtype=np.int64) * 33_000_000
+    res = smooth_video(t_ns, [None] * 10, t_ns, np.zeros((10, 3)), np.zeros((10, 3)), np.array([0, 0, -9.8]))
+    assert res.state == ["lost"] * 10 and np.isnan(res.T_world_cam).all()
+    with pytest.raises(ValueError, match="visual poses"):
+        smooth_video(t_ns, [None] * 3, t_ns, np.zeros((10, 3)), np.zeros((10, 3)), np.array([0, 0, -9.8]))
