@@ -14,6 +14,13 @@ _SHEET_OPTION = typer.Option(
     None, "--contact-sheet", help="Where to write the PNG contact sheet (default: <scene>/contact_sheet.png)."
 )
 _ROOT_OPTION = typer.Option(None, help="Data root (default $UMI_DATA or ./umi_data).")
+_UNUSABLE_S_OPTION = typer.Option(
+    0.0, help="Seconds of unusable video in the middle of each demo (0: none); ground truth and IMU go on."
+)
+_UNUSABLE_KIND_OPTION = typer.Option("blank", help="blank (a blank surface fills the view) or blur (extreme motion blur).")
+_UNUSABLE_DEMOS_OPTION = typer.Option(
+    None, help="Comma-separated demo indices that get an unusable stretch, e.g. 0,2 (default: every demo)."
+)
 
 
 def main(
@@ -28,6 +35,9 @@ def main(
     mirrors: bool = typer.Option(True, "--mirrors/--no-mirrors", help="Render the side mirrors."),
     workers: int = typer.Option(2, help="Parallel render processes."),
     overwrite: bool = typer.Option(False, help="Replace an existing scene folder."),
+    unusable_s: float = _UNUSABLE_S_OPTION,
+    unusable_kind: str = _UNUSABLE_KIND_OPTION,
+    unusable_demos: str | None = _UNUSABLE_DEMOS_OPTION,
     contact_sheet: Path | None = _SHEET_OPTION,
     no_sheet: bool = typer.Option(False, "--no-contact-sheet", help="Skip the contact sheet."),
     data_root: Path | None = _ROOT_OPTION,
@@ -38,10 +48,17 @@ def main(
     from umi_ops.sim.session import SynthConfig, SynthError, synthesize
 
     try:
+        only = None
+        if unusable_demos is not None:
+            try:
+                only = tuple(int(d) for d in unusable_demos.split(",") if d.strip())
+            except ValueError:
+                raise SynthError(f"--unusable-demos must be comma-separated demo indices, got {unusable_demos!r}") from None
         cfg = SynthConfig(
             task=task, scene=scene, demos=demos, seed=seed, grippers=grippers, width=width, height=height,
             fps=Fraction(fps), mirrors=mirrors, workers=workers, overwrite=overwrite,
-            data_root=resolve_root(data_root),
+            data_root=resolve_root(data_root), unusable_s=unusable_s, unusable_kind=unusable_kind,
+            unusable_demos=only,
         )
     except (SynthError, ValueError, ZeroDivisionError) as e:
         typer.echo(f"error: {e}", err=True)
@@ -67,6 +84,7 @@ def main(
         typer.echo(
             f"  raw_videos/{v['file_name']}  {v['role']:<19} camera {v['serial']}  "
             f"{v['n_frames']:>4} frames  {v['duration_s']:.1f} s"
+            + (f"  unusable frames {v['unusable'][0]}-{v['unusable'][1] - 1}" if v.get("unusable") else "")
         )
     typer.echo(f"  camera_intrinsics.json, masks/, ground_truth/ ({len(summary.videos)} videos + session.json)")
     if not no_sheet:

@@ -6,7 +6,7 @@ Layout written under ``<data_root>/sessions/<scene>/``::
     raw_videos/GH01xxxx.MP4          per camera: mapping, gripper calibration, demos
     camera_intrinsics.json           UMI's JSON layout (the virtual lens)
     masks/mask_mirror.png, ...       the mirror and lens regions, UMI's mask layout
-    ground_truth/<stem>.parquet      per video: frame poses, width, object poses
+    ground_truth/<stem>.parquet      per video: frame poses, width, object poses (and ``unusable``)
     ground_truth/<stem>_imu.parquet  per video: true IMU samples and biases
     ground_truth/session.json        cameras, roles, clock offsets, task facts per demo
 
@@ -71,6 +71,11 @@ class SynthConfig:
     workers: int = 2
     overwrite: bool = False
     camera_model: str = "HERO9 Black"
+    # An unusable stretch (umi_ops.sim.unusable) of this many seconds in each demo of
+    # ``unusable_demos`` (None: every demo); 0 = off. The true motion, ground truth and IMU go on.
+    unusable_s: float = 0.0
+    unusable_kind: str = "blank"  # "blank" (a blank surface fills the view) or "blur" (extreme motion blur)
+    unusable_demos: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.demos < 0:
@@ -96,6 +101,28 @@ class SynthConfig:
         if self.grippers not in task.gripper_counts:
             counts = " or ".join(str(c) for c in task.gripper_counts)
             raise SynthError(f"task {self.task!r} needs {counts} gripper(s), got --grippers {self.grippers}")
+        self._check_unusable()
+
+    def _check_unusable(self) -> None:
+        from umi_ops.sim.unusable import UNUSABLE_KINDS
+
+        if not (np.isfinite(self.unusable_s) and 0.0 <= self.unusable_s <= 5.0):
+            raise SynthError(f"--unusable-s must be in [0, 5] seconds, got {self.unusable_s}")
+        if self.unusable_kind not in UNUSABLE_KINDS:
+            kinds = ", ".join(UNUSABLE_KINDS)
+            raise SynthError(f"--unusable-kind must be one of {kinds}, got {self.unusable_kind!r}")
+        if self.unusable_demos is None:
+            return
+        try:
+            demos = tuple(int(d) for d in self.unusable_demos)
+        except (TypeError, ValueError):
+            raise SynthError(f"--unusable-demos must be demo indices, got {self.unusable_demos!r}") from None
+        if self.unusable_s <= 0:
+            raise SynthError("--unusable-demos needs --unusable-s > 0")
+        bad = [d for d in demos if not 0 <= d < self.demos]
+        if bad:
+            raise SynthError(f"--unusable-demos must be in [0, {self.demos}) (there are {self.demos} demos), got {bad}")
+        object.__setattr__(self, "unusable_demos", tuple(sorted(set(demos))))
 
     @property
     def intrinsics(self) -> FisheyeIntrinsics:
@@ -243,6 +270,39 @@ def schedule(cfg: SynthConfig) -> list[VideoJob]:
     return jobs
 
 
+def unusable_frames(cfg: SynthConfig, job: VideoJob) -> tuple[int, int] | None:
+    """Frames ``[start, end)`` of ``job``'s unusable stretch (deterministic from the seed), or None.
+
+    Raises :class:`SynthError` when a demo that should get one is too short for it.
+    """
+    from umi_ops.sim.unusable import UNUSABLE_MARGIN_S, unusable_span
+
+    if cfg.unusable_s <= 0 or job.role != "demo":
+        return None
+    if cfg.unusable_demos is not None and job.index not in cfg.unusable_demos:
+        return None
+    u = float(_rng(cfg, 60, job.index, job.camera).uniform())
+    span = unusable_span(job.n_frames, float(cfg.fps), cfg.unusable_s, u)
+    if span is None:
+        raise SynthError(
+            f"demo {job.index} ({job.file_name}) is {job.n_frames / float(cfg.fps):.1f} s long: too short for a "
+            f"{cfg.unusable_s} s unusable stretch {UNUSABLE_MARGIN_S:g} s away from both ends"
+        )
+    return span
+
+
+def _obscurer(cfg: SynthConfig, job: VideoJob, world: Any, renderer: Any) -> Any:
+    from umi_ops.sim.scene import finger_body_name
+    from umi_ops.sim.unusable import Obscurer
+
+    m = world.model
+    bodies = [m.body(f"gripper{job.camera}").id] + [m.body(finger_body_name(job.camera, s)).id for s in (-1, 1)]
+    maps = renderer.maps
+    mirror = np.isin(maps.source, [i for i, v in enumerate(maps.views) if v.startswith("mirror")])
+    return Obscurer(kind=cfg.unusable_kind, lens=maps.source >= 0, mirror=mirror, vignette=maps.vignette,
+                    own_geoms=np.isin(m.geom_bodyid, bodies), rng=_rng(cfg, 61, job.index, job.camera))
+
+
 # ----------------------------------------------------------------------------- rendering
 _WORLD_CACHE: dict[tuple[Any, ...], Any] = {}
 
@@ -280,8 +340,10 @@ def blur_subframes(traj: DenseTrajectory, frame_times: np.ndarray, exposure_s: f
 
 
 def ground_truth_table(states: list[Any], camera: int, start_time_ns: int, t0: float, fps: float,
-                       T_cam_tcp: np.ndarray, object_names: tuple[str, ...]) -> pa.Table:
-    """Per-frame ground truth (DESIGN.md section 6) of camera ``camera``'s video."""
+                       T_cam_tcp: np.ndarray, object_names: tuple[str, ...],
+                       unusable: np.ndarray | None = None) -> pa.Table:
+    """Per-frame ground truth (DESIGN.md section 6) of camera ``camera``'s video; ``unusable``
+    (per-frame bools) adds an ``unusable`` column at the end when given."""
     n = len(states)
     T_cam = np.stack([s.T_world_cam[camera] for s in states]) if n else np.zeros((0, 4, 4))
     cols: dict[str, Any] = {
@@ -294,6 +356,8 @@ def ground_truth_table(states: list[Any], camera: int, start_time_ns: int, t0: f
     cols["gripper_width"] = np.array([s.width[camera] for s in states])
     for name in object_names:
         cols.update(se3.pose_columns(name, np.stack([s.objects[name] for s in states]) if n else np.zeros((0, 4, 4))))
+    if unusable is not None:
+        cols["unusable"] = np.asarray(unusable, dtype=bool)
     return pa.table(cols)
 
 
@@ -317,22 +381,33 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
     states: list[Any] = []
 
     blur = blur_subframes(traj, frame_times, cfg.exposure_s, cfg.intrinsics.fx)
+    span = unusable_frames(cfg, job)
+    obscurer = _obscurer(cfg, job, world, renderer) if span is not None else None
+
+    def render_frame(k: int, st: Any) -> np.ndarray:
+        n_sub = int(blur[k])
+        if n_sub <= 1:
+            return renderer.render(world.data)  # type: ignore[no-any-return]
+        # Motion blur: average renders spread over the exposure, centred on the frame time.
+        acc = np.zeros((cfg.height, cfg.width, 3), np.float32)
+        for dt in (np.arange(n_sub) + 0.5) / n_sub * cfg.exposure_s - cfg.exposure_s / 2:
+            st.repose(st.t + float(dt))
+            acc += renderer.render(world.data)
+        st.repose(st.t)
+        return (acc / n_sub + 0.5).astype(np.uint8)
 
     def frames() -> Iterator[np.ndarray]:
+        from umi_ops.sim.unusable import image_motion_dir
+
         for k, st in enumerate(rollout(world, plan.trajectories, plan.initial_objects, plan.attachments,
                                        frame_times, T_cam_tcp)):
             states.append(st)
-            n_sub = int(blur[k])
-            if n_sub <= 1:
-                yield renderer.render(world.data)
-                continue
-            # Motion blur: average renders spread over the exposure, centred on the frame time.
-            acc = np.zeros((cfg.height, cfg.width, 3), np.float32)
-            for dt in (np.arange(n_sub) + 0.5) / n_sub * cfg.exposure_s - cfg.exposure_s / 2:
-                st.repose(st.t + float(dt))
-                acc += renderer.render(world.data)
-            st.repose(st.t)
-            yield (acc / n_sub + 0.5).astype(np.uint8)
+            img = render_frame(k, st)
+            if obscurer is not None and span is not None and span[0] <= k < span[1]:
+                i0, i1 = traj.index(st.t - 0.5 / fps), traj.index(st.t + 0.5 / fps)
+                motion = image_motion_dir(R_cam[i0], R_cam[i1], p_cam[i0], p_cam[i1])
+                img = obscurer.apply(img, renderer.render_geom_ids(world.data), motion)
+            yield img
 
     out = scene_dir / "raw_videos" / job.file_name
     write_gopro_mp4(
@@ -342,7 +417,13 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
         on_frame=progress,
     )
     stem = Path(job.file_name).stem
-    gt = ground_truth_table(states, job.camera, job.start_time_ns, job.t0, fps, T_cam_tcp, task.object_names)
+    flags = None
+    if cfg.unusable_s > 0:  # the column (and the manifest entry) exist only when the option is on
+        flags = np.zeros(len(states), dtype=bool)
+        if span is not None:
+            flags[span[0]:span[1]] = True
+    gt = ground_truth_table(states, job.camera, job.start_time_ns, job.t0, fps, T_cam_tcp, task.object_names,
+                            unusable=flags)
     write_table_atomic(gt, scene_dir / "ground_truth" / f"{stem}.parquet")
     imu_gt = pa.table({
         "t_ns": job.start_time_ns + t_ns,
@@ -352,7 +433,7 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
         **{f"g{a}_bias": imu.gyro_bias[:, i] for i, a in enumerate("xyz")},
     })
     write_table_atomic(imu_gt, scene_dir / "ground_truth" / f"{stem}_imu.parquet")
-    return {
+    result = {
         **asdict(job),
         "gripper_id": job.camera,
         "finger_tag_ids": list(hw.tags.finger_tag_ids[job.camera]),
@@ -360,6 +441,9 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
         "n_imu_samples": len(t_ns),
         "task_info": plan.info if job.role == "demo" else {},
     }
+    if cfg.unusable_s > 0:
+        result["unusable"] = list(span) if span is not None else None  # [start_frame, end_frame)
+    return result
 
 
 # Worker-process entry points (top level so they pickle under the spawn start method).
@@ -403,6 +487,8 @@ def synthesize(
     t_start = time.perf_counter()
     final = check_output(cfg)
     jobs = schedule(cfg)
+    for j in jobs:  # a demo too short for its unusable stretch fails now, not after an hour of rendering
+        unusable_frames(cfg, j)
     total = sum(j.n_frames for j in jobs)
     staging = Path(tempfile.mkdtemp(prefix=f"synth-{cfg.scene}-", dir=Path(cfg.data_root) / "tmp"))
     try:
@@ -497,6 +583,7 @@ def _write_side_files(cfg: SynthConfig, scene_dir: Path, videos: list[dict[str, 
         "resolution": [cfg.width, cfg.height],
         "fov_deg": cfg.fov_deg,
         "mirrors": cfg.mirrors,
+        **({"unusable_s": cfg.unusable_s, "unusable_kind": cfg.unusable_kind} if cfg.unusable_s > 0 else {}),
         "T_cam_tcp_translation": list(hw.gripper.cam_tcp_translation),
         "tags": asdict(hw.tags),
         "imu_noise": asdict(ImuNoise()),
