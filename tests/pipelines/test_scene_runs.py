@@ -27,7 +27,18 @@ def data_root(tmp_path: Path, tiny_session, monkeypatch: pytest.MonkeyPatch) -> 
     return root
 
 
-def test_umi_run_scene_then_sql(data_root: Path) -> None:
+@pytest.fixture()
+def slam_root(tmp_path: Path, slam_session, monkeypatch: pytest.MonkeyPatch) -> Path:
+    root = tmp_path / "umi_data"
+    shutil.copytree(slam_session.scene_dir, root / "sessions" / "first")
+    monkeypatch.setenv("UMI_DATA", str(root))
+    monkeypatch.setenv("DAGSTER_HOME", str(tmp_path / "dagster_home"))
+    return root
+
+
+def test_umi_run_scene_then_sql(slam_root: Path) -> None:
+    """The whole chain through Dagster on a small virtual session: ingest, markers, map, localization."""
+    data_root = slam_root
     runner = CliRunner()
     r = runner.invoke(app, ["run", "first"])
     assert r.exit_code == 0, r.output
@@ -44,6 +55,16 @@ def test_umi_run_scene_then_sql(data_root: Path) -> None:
     assert s.exit_code == 0 and "gripper_calibration" in s.output
     sc = runner.invoke(app, ["scenes"])
     assert sc.exit_code == 0 and "first" in sc.output and "ingested" in sc.output
+    # SLAM: a metric map, and every demo frame with a state; most of them kept.
+    _, m = query(data_root, "SELECT status, n_registered, tag_views FROM scene_maps")
+    assert m[0][0] == "ok" and m[0][1] > 10 and m[0][2] >= 2
+    _, st = query(data_root, "SELECT state, count(*) FROM trajectories GROUP BY state")
+    counts = dict(st)  # type: ignore[arg-type]
+    assert set(counts) <= {"tracked", "inertial", "lost"} and counts.get("tracked", 0) > 100
+    _, loc = query(data_root, "SELECT kept_fraction, csv_path FROM localization")
+    assert loc[0][0] > 0.6 and Path(str(loc[0][1])).exists()
+    assert (data_root / "artifacts" / "pictures" / "first_map.png").stat().st_size > 10_000
+    assert (data_root / "artifacts" / "pictures" / "first_slam_errors.png").exists()
 
 
 def test_second_scene_is_incremental_and_reruns_are_identical(data_root: Path) -> None:
@@ -90,7 +111,10 @@ def test_bad_files_are_rows_and_checks_report(data_root: Path) -> None:
     (bad / "NOTES.MP4").write_text("not a video")
     run = materialize_scene("bad", instance_for(data_root))
     assert run.success, run.failed_steps
-    assert run.failed_checks == ["scene_is_usable"]  # no mapping video
+    # No mapping video: the scene check says so, and so do the map and the localization.
+    assert set(run.failed_checks) == {"scene_is_usable", "map_reprojection_error", "map_gravity_angle", "frames_kept"}
+    _, loc = query(data_root, "SELECT file_name, status, reason FROM localization WHERE scene = 'bad'")
+    assert loc == [("COPY_OF_DEMO.MP4", "failed", loc[0][2])] and "no usable mapping video" in str(loc[0][2])
     _, rows = query(data_root, "SELECT file_name, status, error FROM videos WHERE scene = 'bad' ORDER BY file_name")
     got = {f: (s, e) for f, s, e in rows}
     # Same bytes under two names: the later name is the duplicate and names the original.
