@@ -42,6 +42,7 @@ __all__ = [
     "Lens",
     "TrackPair",
     "bearings",
+    "essential_rotation",
     "fit_axes",
     "fit_focal",
     "fit_time_offset",
@@ -51,11 +52,14 @@ __all__ = [
     "nearest_signed_permutation",
     "project",
     "quat_wxyz",
+    "refit_rotvecs",
     "rotation_angle_deg",
     "rotation_ransac",
+    "slope_cost",
     "track_klt",
     "visual_rotvecs",
     "window_agreement",
+    "window_cost",
 ]
 
 F64 = npt.NDArray[np.float64]
@@ -218,9 +222,9 @@ Method = Literal["rotation", "essential"]
 
 def visual_rotvecs(
     pairs: Sequence[TrackPair], lens: Lens, thresh_px: float = 1.5, min_inliers: int = 15, method: Method = "rotation"
-) -> tuple[F64, npt.NDArray[np.bool_]]:
-    """Camera rotation ``log(R_a^T R_b)`` (N, 3) of every pair (frame a = ``i0``, b = ``i1``)
-    and whether it is valid (enough consistent tracks).
+) -> tuple[F64, npt.NDArray[np.bool_], list[npt.NDArray[np.bool_]]]:
+    """Camera rotation ``log(R_a^T R_b)`` (N, 3) of every pair (frame a = ``i0``, b = ``i1``),
+    whether it is valid (enough consistent tracks), and each pair's inlier mask.
 
     A static point seen in both frames has ``b_b = R_b^T R_a (b_a - t)``; the fit (``method``
     'rotation': pure rotation, RANSAC on bearings; 'essential': essential matrix, which also
@@ -229,19 +233,32 @@ def visual_rotvecs(
     rng = np.random.default_rng(0)
     out = np.zeros((len(pairs), 3))
     ok = np.zeros(len(pairs), dtype=bool)
+    masks: list[npt.NDArray[np.bool_]] = []
     for k, pr in enumerate(pairs):
-        if len(pr.p0) < min_inliers:
-            continue
-        b0, b1 = bearings(pr.p0, lens), bearings(pr.p1, lens)
-        if method == "essential":
-            m, n_in = essential_rotation(b0, b1, thresh_px / lens.f)
-        else:
-            m, inl = rotation_ransac(b0, b1, thresh_px / lens.f, rng=rng)
-            n_in = int(inl.sum())
-        if n_in >= min_inliers:
-            out[k] = Rotation.from_matrix(m.T).as_rotvec()
-            ok[k] = True
-    return out, ok
+        inl = np.zeros(len(pr.p0), dtype=bool)
+        if len(pr.p0) >= min_inliers:
+            b0, b1 = bearings(pr.p0, lens), bearings(pr.p1, lens)
+            if method == "essential":
+                m, n_in = essential_rotation(b0, b1, thresh_px / lens.f)
+            else:
+                m, inl = rotation_ransac(b0, b1, thresh_px / lens.f, rng=rng)
+                n_in = int(inl.sum())
+            if n_in >= min_inliers:
+                out[k] = Rotation.from_matrix(m.T).as_rotvec()
+                ok[k] = True
+        masks.append(inl)
+    return out, ok, masks
+
+
+def refit_rotvecs(pairs: Sequence[TrackPair], masks: Sequence[npt.NDArray[np.bool_]], lens: Lens) -> F64:
+    """Like :func:`visual_rotvecs` ('rotation') with fixed inliers: least squares only (fast;
+    for searching the focal). Pairs with fewer than 3 inliers get a zero rotation."""
+    out = np.zeros((len(pairs), 3))
+    for k, (pr, m) in enumerate(zip(pairs, masks, strict=True)):
+        if m.sum() >= 3:
+            r = kabsch(bearings(pr.p0[m], lens), bearings(pr.p1[m], lens))
+            out[k] = Rotation.from_matrix(r.T).as_rotvec()
+    return out
 
 
 # ------------------------------------------------------------------------------ gyroscope
@@ -287,16 +304,16 @@ class GyroIntegrator:
 
 
 def fit_time_offset(
-    t_mid: F64, rate_vis: F64, gyro: GyroIntegrator, dt: F64, max_offset_s: float = 0.3, step_s: float = 0.002
+    rv_vis: F64, dt: F64, ref: Callable[[float], F64], max_offset_s: float = 0.3, step_s: float = 0.002
 ) -> tuple[float, float]:
-    """Time offset (s) that maximises the correlation between the visual rotation-rate norm
-    ``rate_vis`` (rad/s, at interval midpoints ``t_mid`` of length ``dt``) and the gyroscope's,
-    and that correlation. Axis- and focal-free (a norm, and a correlation)."""
+    """Time offset (s) that maximises the correlation between the rotation-rate norms of the
+    visual rotations ``rv_vis`` (N, 3) over intervals ``dt`` (N,) and of the reference
+    rotations ``ref(offset)`` (N, 3), and that correlation. Axis- and focal-free."""
+    rate_vis = np.linalg.norm(rv_vis, axis=1) / dt
     best, best_c = 0.0, -np.inf
     for off in np.arange(-max_offset_s, max_offset_s + step_s / 2, step_s):
-        g = gyro.relative(t_mid - dt / 2 + off, t_mid + dt / 2 + off)
-        rate_g = np.linalg.norm(g.as_rotvec(), axis=1) / dt
-        c = float(np.corrcoef(rate_vis, rate_g)[0, 1])
+        rate_ref = np.linalg.norm(ref(float(off)), axis=1) / dt
+        c = float(np.corrcoef(rate_vis, rate_ref)[0, 1])
         if c > best_c:
             best, best_c = float(off), c
     return best, best_c
@@ -328,29 +345,55 @@ def golden_section(fun: Callable[[float], float], lo: float, hi: float, iters: i
 
 def fit_focal(
     pairs: Sequence[TrackPair],
-    ref: Callable[[Sequence[TrackPair]], F64],
+    masks: Sequence[npt.NDArray[np.bool_]],
+    cost: Callable[[F64], float],
     lens0: Lens,
     f_range: tuple[float, float],
-    n_grid: int = 12,
+    n_grid: int = 16,
 ) -> tuple[float, float]:
-    """Focal (px) whose visual rotations best match the reference rotation vectors
-    ``ref(pairs)`` (N, 3): coarse log-spaced grid, then golden-section search around the best
-    grid point. Cost: median over valid pairs of ``|rv_vis - rv_ref|`` (rad). Returns
-    ``(f, cost)``."""
-    rv_ref = ref(pairs)
+    """Focal (px) whose visual rotations (:func:`refit_rotvecs` on the inliers ``masks``)
+    minimise ``cost(rotvecs)`` (e.g. :func:`slope_cost`): coarse log-spaced grid, then
+    golden-section search around the best grid point. Returns ``(f, cost)``."""
 
-    def cost(logf: float) -> float:
-        rv, ok = visual_rotvecs(pairs, lens0.with_f(float(np.exp(logf))))
-        if ok.sum() < 5:
-            return float("inf")
-        return float(np.median(np.linalg.norm(rv[ok] - rv_ref[ok], axis=1)))
+    def c(logf: float) -> float:
+        return cost(refit_rotvecs(pairs, masks, lens0.with_f(float(np.exp(logf)))))
 
     grid = np.linspace(np.log(f_range[0]), np.log(f_range[1]), n_grid)
-    costs = [cost(x) for x in grid]
+    costs = [c(x) for x in grid]
     k = int(np.argmin(costs))
     lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, n_grid - 1)]
-    best = golden_section(cost, float(lo), float(hi), iters=12)
-    return float(np.exp(best)), cost(best)
+    best = golden_section(c, float(lo), float(hi), iters=16)
+    return float(np.exp(best)), c(best)
+
+
+def slope_cost(ok: npt.NDArray[np.bool_], rv_ref: F64) -> Callable[[F64], float]:
+    """Cost for :func:`fit_focal`: ``|log s|`` with ``s = Σ <rv, ref> / Σ |ref|²`` the regression
+    slope of the visual rotation vectors on the reference's (valid pairs ``ok``). A focal that is
+    too short inflates the visual rotations (s > 1), too long shrinks them. Tracking noise and
+    the apparent rotation from translation are (mostly) uncorrelated with the reference, so they
+    do not bias ``s``; a residual cost would instead be minimised by shrinking them (too long a
+    focal)."""
+    ref = rv_ref[ok]
+    den = float(np.sum(ref * ref))
+
+    def cost(rv: F64) -> float:
+        num = float(np.sum(rv[ok] * ref))
+        return abs(float(np.log(num / den))) if num > 0 and den > 0 else float("inf")
+
+    return cost
+
+
+def window_cost(
+    pairs: Sequence[TrackPair], ok: npt.NDArray[np.bool_], rv_ref: F64, window_s: float = 1.0
+) -> Callable[[F64], float]:
+    """Mean angle (degrees) between visual and reference rotations over ``window_s`` windows
+    (a cost to compare lens models at their calibrated focal)."""
+
+    def cost(rv: F64) -> float:
+        a = window_agreement(pairs, rv, ok, rv_ref, window_s=window_s, step_s=window_s / 2)
+        return float(np.mean(a.err_deg)) if len(a.err_deg) else float("inf")
+
+    return cost
 
 
 # ------------------------------------------------------------------------------ agreement
