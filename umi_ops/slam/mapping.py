@@ -55,7 +55,7 @@ class MappingError(RuntimeError):
 
 @dataclass(frozen=True)
 class MapOptions:
-    keyframe_flow_px: float = 0.015  # new keyframe after this median flow (fraction of image width)
+    keyframe_flow_px: float = 0.01  # new keyframe after this median flow (fraction of image width)
     keyframe_min_tracked: float = 0.6  # ... or when fewer of the keyframe's corners are still tracked
     max_keyframes: int = 240
     max_features: int = 2000
@@ -65,6 +65,8 @@ class MapOptions:
     min_tag_views: int = 2
     seed: int = 0
     threads: int = 2
+    ba_global_ratio: float = 1.1  # COLMAP's global bundle adjustment each time the model grows this much
+    mapper: str = "global"  # COLMAP's global SfM (GLOMAP), or "incremental"
 
 
 @dataclass
@@ -469,10 +471,31 @@ def _sfm(
     mapper.triangulation.random_seed = opts.seed
     mapper.num_threads = opts.threads
     mapper.multiple_models = False
+    mapper.ba_global_frames_ratio = opts.ba_global_ratio
+    mapper.ba_global_points_ratio = opts.ba_global_ratio
     mapper.mapper.init_min_tri_angle = 4.0  # a hand-held scan has small baselines between keyframes
     mapper.extract_colors = False
-    say("incremental SfM")
-    models = pycolmap.incremental_mapping(db_path, images, work / "sparse", mapper)
+    if opts.mapper == "global":
+        g = pycolmap.GlobalPipelineOptions()
+        g.random_seed = opts.seed
+        g.num_threads = opts.threads
+        g.multiple_models = False
+        g.mapper.random_seed = opts.seed
+        g.mapper.num_threads = opts.threads
+        g.mapper.rotation_averaging.random_seed = opts.seed
+        g.mapper.global_positioning.random_seed = opts.seed
+        g.mapper.global_positioning.use_gpu = False
+        g.mapper.retriangulation.random_seed = opts.seed
+        ba = g.mapper.bundle_adjustment
+        ba.refine_focal_length = False
+        ba.refine_extra_params = False
+        ba.refine_principal_point = False
+        ba.ceres.use_gpu = False
+        say("global SfM")
+        models = pycolmap.global_mapping(db_path, images, work / "sparse", g)
+    else:
+        say("incremental SfM")
+        models = pycolmap.incremental_mapping(db_path, images, work / "sparse", mapper)
     if not models:
         raise MappingError(f"COLMAP could not initialize a model from {len(keyframes)} keyframes "
                            "(too little texture or parallax in the mapping video)")

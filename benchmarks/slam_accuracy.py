@@ -1,0 +1,164 @@
+"""SLAM accuracy on fresh virtual sessions, against ground truth, with no alignment.
+
+Usage::
+
+    .venv/bin/python benchmarks/slam_accuracy.py [--seed 7] [--demos 4] [--unusable-s 0.3]
+        [--unusable-kind blank] [--no-bimanual] [--root DIR] [--reuse]
+
+Synthesizes (in ``--root``, default a temporary folder) a one-gripper ``cup_arrangement``
+session at 640x480 whose demo 0 has an unusable stretch (a blank surface for 0.3 s), and a
+two-gripper ``box_lift`` session; runs ingest, mapping and localization on each; prints
+(issue D's "Done when"):
+
+- TCP position / rotation error over all tracked frames (world frame, no alignment);
+- frames kept (tracked + inertial) and the state counts;
+- inside the unusable stretch: position error, and whether tracking is back within 1 s after it;
+- bimanual: error of the relative pose between the two grippers' TCPs;
+- mapping facts (keyframes, reprojection error, gravity angle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from umi_ops.ingest.registry import scan_raw_videos
+from umi_ops.ingest.videos import ingest_scene
+from umi_ops.sim.session import SynthConfig, synthesize
+from umi_ops.slam.evaluate import relative_pose_errors, trajectory_errors
+from umi_ops.slam.stage import SlamConfig, localize_scene, map_scene
+
+
+@dataclass
+class SlamRun:
+    scene_dir: Path
+    videos: pa.Table
+    map_summary: dict[str, Any]
+    localization: pa.Table
+    trajectories: pa.Table
+    video_s: dict[str, float]  # seconds of video: mapping, demo
+    seconds: dict[str, float]  # processing seconds: ingest, mapping, localization
+
+
+def run_slam(cfg: SynthConfig, reuse: bool, slam: SlamConfig | None = None) -> SlamRun:
+    """Synthesize (unless reused), ingest, map and localize one session; time each step."""
+    scene_dir = Path(cfg.data_root) / "sessions" / cfg.scene
+    if not (reuse and (scene_dir / "COPY_COMPLETE").exists()):
+        t = time.perf_counter()
+        synthesize(cfg)
+        print(f"[{cfg.scene}] synthesized in {time.perf_counter() - t:.0f} s")
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+    res = ingest_scene(scene_dir, scan_raw_videos(scene_dir))
+    seconds["ingest"] = time.perf_counter() - t
+    out = Path(cfg.data_root) / "artifacts" / "bench" / cfg.scene
+    t = time.perf_counter()
+    m = map_scene(cfg.scene, scene_dir, res.videos, res.frames, res.imu, out / "map", config=slam,
+                  work_root=Path(cfg.data_root))
+    seconds["mapping"] = time.perf_counter() - t
+    t = time.perf_counter()
+    loc = localize_scene(cfg.scene, scene_dir, res.videos, res.frames, res.imu, m["map_summary"], out / "csv",
+                         config=slam)
+    seconds["localization"] = time.perf_counter() - t
+    rows = res.videos.to_pylist()
+    video_s = {role: sum(float(r["duration_s"] or 0) for r in rows if r["role"] == role and r["status"] == "ok")
+               for role in ("mapping", "demo")}
+    return SlamRun(scene_dir, res.videos, m["map_summary"].to_pylist()[0], loc["localization"], loc["trajectories"],
+                   video_s, seconds)
+
+
+def report(run: SlamRun) -> dict[str, float]:
+    ms = run.map_summary
+    print(f"map: {ms['status']} {ms['reason'] or ''} keyframes {ms['n_registered']}/{ms['n_keyframes']}, "
+          f"{ms['n_points']} points, reprojection {ms['reprojection_px']:.2f} px, tag views {ms['tag_views']}, "
+          f"gravity angle {ms['gravity_angle_deg']:.2f} deg" if ms["status"] == "ok" else f"map failed: {ms['reason']}")
+    errors = trajectory_errors(run.scene_dir, run.videos, run.trajectories)
+    names = dict(zip(run.videos.column("video_id").to_pylist(), run.videos.column("file_name").to_pylist(),
+                     strict=True))
+    pos_all, rot_all, stretch_err, recovered = [], [], [], []
+    for e in errors:
+        tracked = np.array([s == "tracked" for s in e.state])
+        pos_all += list(e.pos_m[tracked])
+        rot_all += list(e.rot_deg[tracked])
+        gt = pq.read_table(run.scene_dir / "ground_truth" / f"{Path(names[e.video_id]).stem}.parquet")
+        line = (f"  {names[e.video_id]}: {tracked.sum()}/{len(e.state)} tracked, "
+                f"{e.state.count('inertial')} inertial, {e.state.count('lost')} lost; TCP "
+                f"{np.mean(e.pos_m[tracked]) * 1e3:.2f} mm, {np.mean(e.rot_deg[tracked]):.3f} deg")
+        if "unusable" in gt.column_names:
+            u = np.array(gt.column("unusable").to_pylist(), dtype=bool)[: len(e.state)]
+            if u.any():
+                inside = e.pos_m[u]
+                stretch_err += list(inside)
+                after = np.flatnonzero(u)[-1] + 1
+                back = [k for k in range(after, min(after + 31, len(e.state))) if e.state[k] == "tracked"]
+                recovered.append(bool(back))
+                inside_states = {s: [e.state[k] for k in np.flatnonzero(u)].count(s) for s in ("tracked", "inertial", "lost")}
+                line += (f"; unusable stretch ({u.sum()} frames, states {inside_states}): error mean "
+                         f"{np.nanmean(inside) * 1e3:.1f} mm, max {np.nanmax(inside) * 1e3:.1f} mm, tracking back "
+                         f"{(back[0] - after) / 30:.2f} s after it" if back else "; not recovered within 1 s")
+        print(line)
+    states = run.trajectories.column("state").to_pylist()
+    kept = (states.count("tracked") + states.count("inertial")) / max(len(states), 1)
+    out = {"pos_mm": float(np.mean(pos_all) * 1e3) if pos_all else float("nan"),
+           "rot_deg": float(np.mean(rot_all)) if rot_all else float("nan"), "kept": kept}
+    print(f"TCP error over {len(pos_all)} tracked frames: {out['pos_mm']:.2f} mm, {out['rot_deg']:.3f} deg "
+          f"(target <= 5 mm / 1.5 deg; aim 3 mm / 1 deg)")
+    print(f"frames kept {100 * kept:.2f} % ({states.count('tracked')} tracked, {states.count('inertial')} inertial, "
+          f"{states.count('lost')} lost; target >= 98 %)")
+    if stretch_err:
+        out["stretch_mm"] = float(np.nanmean(stretch_err) * 1e3)
+        print(f"unusable stretches: mean error {out['stretch_mm']:.1f} mm (target <= 20 mm), recovered "
+              f"{sum(recovered)}/{len(recovered)}")
+    rows = run.videos.to_pylist()
+    pairs: dict[str, list[str]] = {}
+    for r in rows:
+        if r["role"] == "demo" and r["pair_id"] and r["status"] == "ok":
+            pairs.setdefault(r["pair_id"], []).append(r["video_id"])
+    pp = [(v[0], v[1]) for v in pairs.values() if len(v) == 2]
+    if pp:
+        rel = relative_pose_errors(run.scene_dir, run.videos, run.trajectories, pp)
+        for a, b, pe, re in rel:
+            print(f"  relative pose {names[a]} - {names[b]}: {pe * 1e3:.2f} mm, {re:.3f} deg")
+        if rel:
+            out["rel_mm"] = float(np.mean([r[2] for r in rel]) * 1e3)
+            out["rel_deg"] = float(np.mean([r[3] for r in rel]))
+            print(f"bimanual relative pose: {out['rel_mm']:.2f} mm, {out['rel_deg']:.3f} deg (target <= 8 mm / 1 deg)")
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--demos", type=int, default=4)
+    ap.add_argument("--unusable-s", type=float, default=0.3)
+    ap.add_argument("--unusable-kind", default="blank", choices=["blank", "blur"])
+    ap.add_argument("--no-bimanual", action="store_true")
+    ap.add_argument("--root", type=Path, default=None)
+    ap.add_argument("--reuse", action="store_true", help="reuse sessions already synthesized in --root")
+    args = ap.parse_args()
+    root = args.root or Path(tempfile.mkdtemp(prefix="umi_slam_bench_"))
+    print(f"data root {root}")
+    single = SynthConfig(task="cup_arrangement", scene=f"bench_cup_s{args.seed}", demos=args.demos, seed=args.seed,
+                         data_root=root, unusable_s=args.unusable_s, unusable_kind=args.unusable_kind,
+                         unusable_demos=(0,) if args.unusable_s > 0 and args.demos else None)
+    print(f"== one gripper, {single.task}, seed {args.seed}, {args.demos} demos "
+          f"(demo 0 with a {args.unusable_s} s {args.unusable_kind} stretch)")
+    report(run_slam(single, args.reuse))
+    if not args.no_bimanual:
+        bi = SynthConfig(task="box_lift", scene=f"bench_box_s{args.seed}", demos=max(1, args.demos // 2),
+                         seed=args.seed, grippers=2, data_root=root)
+        print(f"== two grippers, {bi.task}, seed {args.seed}, {bi.demos} demos")
+        report(run_slam(bi, args.reuse))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
