@@ -34,6 +34,7 @@ demo: setup
 	$(BIN)/umi synth --task cup_arrangement --scene demo_cup --demos 8 --seed 0 --overwrite
 	$(BIN)/umi run demo_cup
 	$(BIN)/umi sql "SELECT role, count(*) AS videos FROM videos WHERE scene = 'demo_cup' GROUP BY role ORDER BY role"
+	$(BIN)/umi sql "SELECT file_name, tracked, inertial, lost, round(kept_fraction, 4) AS kept FROM localization WHERE scene = 'demo_cup' ORDER BY file_name"
 
 test: setup lint
 	$(BIN)/python -m pytest -q

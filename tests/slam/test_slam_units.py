@@ -99,3 +99,19 @@ def test_smoother_without_any_visual_pose_is_all_lost() -> None:
     assert res.state == ["lost"] * 10 and np.isnan(res.T_world_cam).all()
     with pytest.raises(ValueError, match="visual poses"):
         smooth_video(t_ns, [None] * 3, t_ns, np.zeros((10, 3)), np.zeros((10, 3)), np.array([0, 0, -9.8]))
+
+
+def test_calibrated_imu_rotation_replaces_the_model_mapping(tmp_path) -> None:
+    import json
+
+    from umi_ops.gopro.reader import R_CAM_GOPRO
+    from umi_ops.slam.stage import load_imu_alignment
+
+    assert load_imu_alignment(tmp_path) is None
+    tilt = Rotation.from_euler("z", 2.0, degrees=True).as_matrix()
+    (tmp_path / "imu_camera_alignment.json").write_text(json.dumps({
+        "R_cam_imu": (tilt @ R_CAM_GOPRO).tolist(), "R_cam_imu_nominal": R_CAM_GOPRO.tolist(), "time_offset_s": 0.005}))
+    got = load_imu_alignment(tmp_path)
+    assert got is not None
+    R_fix, offset_ns, _ = got
+    assert np.allclose(R_fix, tilt) and offset_ns == 5_000_000

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import io
+import json
 import logging
 import multiprocessing as mp
 import time
@@ -138,22 +139,50 @@ def load_slam_mask(scene_dir: Path) -> tuple[NDArray[np.uint8] | None, str]:
     return None, "none (only the fisheye image circle is used)"
 
 
+IMU_ALIGNMENT = "imu_camera_alignment.json"
+
+
+def load_imu_alignment(scene_dir: Path) -> tuple[FloatArray, int, str] | None:
+    """A calibrated IMU-to-camera rotation for the scene's camera (``umi calibrate-camera``),
+    as ``(R_fix, offset_ns, source)``: ``R_fix`` corrects the per-model axis mapping the
+    ``imu`` table was written with (``w_cam = R_fix @ w_table``), ``offset_ns`` is subtracted
+    from IMU times. None when the scene has no ``imu_camera_alignment.json``."""
+    path = Path(scene_dir) / IMU_ALIGNMENT
+    if not path.exists():
+        return None
+    d = json.loads(path.read_text())
+    R = np.asarray(d["R_cam_imu"], dtype=np.float64).reshape(3, 3)
+    nominal = np.asarray(d.get("R_cam_imu_nominal", np.eye(3).tolist()), dtype=np.float64).reshape(3, 3)
+    return R @ nominal.T, round(float(d.get("time_offset_s", 0.0)) * 1e9), str(path)
+
+
+def _imu_arrays(imu: pa.Table, video_id: str, alignment: tuple[FloatArray, int, str] | None
+                ) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
+    im = _rows_of(imu, video_id).sort_by("t_ns")
+    t = im.column("t_ns").to_numpy().astype(np.int64)
+    acc = np.column_stack([im.column(c).to_numpy() for c in ("ax", "ay", "az")]).reshape(-1, 3)
+    gyr = np.column_stack([im.column(c).to_numpy() for c in ("gx", "gy", "gz")]).reshape(-1, 3)
+    if alignment is not None:
+        R, off, _ = alignment
+        t, acc, gyr = t - off, acc @ R.T, gyr @ R.T
+    return t, acc, gyr
+
+
 def _rows_of(t: pa.Table, video_id: str) -> pa.Table:
     return t.filter(pc.field("video_id") == video_id)
 
 
-def _accel_lookup(imu: pa.Table, frames: pa.Table) -> Callable[[str, int], FloatArray | None]:
+def _accel_lookup(imu: pa.Table, frames: pa.Table, alignment: tuple[FloatArray, int, str] | None
+                  ) -> Callable[[str, int], FloatArray | None]:
     """``accel_at(video_id, frame_idx)``: mean specific force over +-0.1 s when the camera is still."""
     cache: dict[str, tuple[NDArray[np.int64], FloatArray, FloatArray, dict[int, int]]] = {}
 
     def at(video_id: str, frame_idx: int) -> FloatArray | None:
         if video_id not in cache:
-            rows = _rows_of(imu, video_id).sort_by("t_ns")
             fr = _rows_of(frames, video_id)
+            t_imu, acc, gyr = _imu_arrays(imu, video_id, alignment)
             cache[video_id] = (
-                rows.column("t_ns").to_numpy(),
-                np.column_stack([rows.column(c).to_numpy() for c in ("ax", "ay", "az")]),
-                np.column_stack([rows.column(c).to_numpy() for c in ("gx", "gy", "gz")]),
+                t_imu, acc, gyr,
                 dict(zip(fr.column("frame_idx").to_pylist(), fr.column("t_ns").to_pylist(), strict=True)),
             )
         t, a, g, ft = cache[video_id]
@@ -197,7 +226,7 @@ def map_scene(
         mask = image_mask(intr, excluded)
         try:
             sm = build_map([(r["video_id"], Path(r["path"])) for r in rows], intr, map_dir, tags=cfg.tags, mask=mask,
-                           accel_at=_accel_lookup(imu, frames), opts=cfg.mapping, work_root=work_root,
+                           accel_at=_accel_lookup(imu, frames, load_imu_alignment(scene_dir)), opts=cfg.mapping, work_root=work_root,
                            progress=progress)
         except MappingError as e:
             summary["reason"] = str(e)
@@ -327,16 +356,15 @@ def localize_scene(
     cfg = config or SlamConfig()
     ms = map_summary.to_pylist()[0]
     demos = [r for r in videos.to_pylist() if r["status"] == "ok" and r["role"] == "demo" and r["n_frames"]]
+    alignment = load_imu_alignment(scene_dir)
     jobs: list[_VideoJob] = []
     for r in demos:
         fr = _rows_of(frames, r["video_id"]).sort_by("frame_idx")
-        im = _rows_of(imu, r["video_id"]).sort_by("t_ns")
+        t_imu, acc, gyr = _imu_arrays(imu, r["video_id"], alignment)
         jobs.append(_VideoJob(
             scene, r["video_id"], r["file_name"], str(r["path"]),
             None if r["gripper_id"] is None else int(r["gripper_id"]),
-            fr.column("t_ns").to_numpy().astype(np.int64), im.column("t_ns").to_numpy().astype(np.int64),
-            np.column_stack([im.column(c).to_numpy() for c in ("ax", "ay", "az")]).reshape(-1, 3),
-            np.column_stack([im.column(c).to_numpy() for c in ("gx", "gy", "gz")]).reshape(-1, 3),
+            fr.column("t_ns").to_numpy().astype(np.int64), t_imu, acc, gyr,
             str(Path(csv_dir) / f"{Path(r['file_name']).stem}_camera_trajectory.csv"),
         ))
     tables: list[pa.Table] = []
