@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/slam_accuracy.py [--seed 7] [--demos 4] [--unusable-s 0.3]
-        [--unusable-kind blank] [--no-bimanual] [--root DIR] [--reuse]
+        [--unusable-kind blank] [--no-bimanual] [--root DIR] [--reuse] [--extend-map]
 
 Synthesizes (in ``--root``, default a temporary folder) a one-gripper ``cup_arrangement``
 session at 640x480 whose demo 0 has an unusable stretch (a blank surface for 0.3 s), and a
@@ -143,7 +143,9 @@ def main() -> int:
     ap.add_argument("--no-bimanual", action="store_true")
     ap.add_argument("--root", type=Path, default=None)
     ap.add_argument("--reuse", action="store_true", help="reuse sessions already synthesized in --root")
+    ap.add_argument("--extend-map", action="store_true", help="add demo keyframes to the map (map as initialization)")
     args = ap.parse_args()
+    slam = SlamConfig(extend_map_with_demos=args.extend_map)
     root = args.root or Path(tempfile.mkdtemp(prefix="umi_slam_bench_"))
     print(f"data root {root}")
     single = SynthConfig(task="cup_arrangement", scene=f"bench_cup_s{args.seed}", demos=args.demos, seed=args.seed,
@@ -151,12 +153,12 @@ def main() -> int:
                          unusable_demos=(0,) if args.unusable_s > 0 and args.demos else None)
     print(f"== one gripper, {single.task}, seed {args.seed}, {args.demos} demos "
           f"(demo 0 with a {args.unusable_s} s {args.unusable_kind} stretch)")
-    report(run_slam(single, args.reuse))
+    report(run_slam(single, args.reuse, slam))
     if not args.no_bimanual:
         bi = SynthConfig(task="box_lift", scene=f"bench_box_s{args.seed}", demos=max(1, args.demos // 2),
                          seed=args.seed, grippers=2, data_root=root)
         print(f"== two grippers, {bi.task}, seed {args.seed}, {bi.demos} demos")
-        report(run_slam(bi, args.reuse))
+        report(run_slam(bi, args.reuse, slam))
     return 0
 
 

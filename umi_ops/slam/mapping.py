@@ -66,6 +66,7 @@ class MapOptions:
     seed: int = 0
     threads: int = 2
     ba_global_ratio: float = 1.1  # COLMAP's global bundle adjustment each time the model grows this much
+    extension_keyframes: int = 12
     mapper: str = "global"  # COLMAP's global SfM (GLOMAP), or "incremental"
 
 
@@ -310,8 +311,14 @@ def build_map(
     opts: MapOptions | None = None,
     work_root: Path | None = None,
     progress: Callable[[str], None] | None = None,
+    extension_videos: Sequence[tuple[str, Path]] = (),
 ) -> SceneMap:
     """Map the scene from ``(video_id, path)`` mapping videos; write the reconstruction to ``out_dir``.
+
+    ``extension_videos``: demo videos whose keyframes (at most ``opts.extension_keyframes``
+    each) are added to the map, so that localization does not depend on the mapping video
+    alone (UMI's "map as initialization"); matching is sequential within each video plus
+    retrieval pairs across videos.
 
     ``mask``: 255 where features may be taken (gripper and mirrors black). ``accel_at(video_id,
     frame_idx)``: the accelerometer (camera frame, m/s^2) averaged around a frame, or None when
@@ -325,6 +332,12 @@ def build_map(
     for video_id, path in mapping_videos:
         kfs = select_keyframes(iter_frames(path), extractor, detector, video_id, opts)
         say(f"{video_id}: {len(kfs)} keyframes")
+        keyframes.extend(kfs)
+    for video_id, path in extension_videos:  # "map as initialization": demo views join the map
+        kfs = select_keyframes(iter_frames(path), extractor, detector, video_id, opts)
+        if len(kfs) > opts.extension_keyframes:
+            kfs = [kfs[int(i * len(kfs) / opts.extension_keyframes)] for i in range(opts.extension_keyframes)]
+        say(f"{video_id}: {len(kfs)} keyframes extend the map")
         keyframes.extend(kfs)
     if len(keyframes) > opts.max_keyframes:
         step = len(keyframes) / opts.max_keyframes

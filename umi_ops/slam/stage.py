@@ -122,6 +122,7 @@ class SlamConfig:
     localize: LocalizeOptions = field(default_factory=LocalizeOptions)
     smooth: SmoothOptions = field(default_factory=SmoothOptions)
     workers: int = 2
+    extend_map_with_demos: bool = False  # add demo keyframes to the map (see build_map)
 
 
 MASK_NAMES = ("slam_mask.png", "masks/mask_slam_mask.png", "masks/slam_mask.png")
@@ -224,8 +225,11 @@ def map_scene(
         intr, _ = scene_intrinsics(scene_dir, int(rows[0]["width"]), int(rows[0]["height"]))
         excluded, _ = load_slam_mask(scene_dir)
         mask = image_mask(intr, excluded)
+        ext = [(r["video_id"], Path(r["path"])) for r in videos.to_pylist()
+               if cfg.extend_map_with_demos and r["status"] == "ok" and r["role"] == "demo" and r["n_frames"]]
         try:
             sm = build_map([(r["video_id"], Path(r["path"])) for r in rows], intr, map_dir, tags=cfg.tags, mask=mask,
+                           extension_videos=ext,
                            accel_at=_accel_lookup(imu, frames, load_imu_alignment(scene_dir)), opts=cfg.mapping, work_root=work_root,
                            progress=progress)
         except MappingError as e:
