@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.ingest.registry import scan_raw_videos
 from umi_ops.ingest.videos import ingest_scene
 from umi_ops.sim.session import SynthConfig, synthesize
@@ -134,6 +135,20 @@ def report(run: SlamRun) -> dict[str, float]:
     return out
 
 
+def self_calibrated_intrinsics(root: Path, seed: int) -> FisheyeIntrinsics:
+    """Record a virtual ChArUco calibration video of the session's lens and calibrate from it."""
+    from umi_ops.camera.calibrate import calibrate_input
+    from umi_ops.sim.calibration_video import CalibrationVideoConfig, record_calibration_video
+
+    cfg = CalibrationVideoConfig(seed=seed)
+    video = root / "calibration" / "calibration.MP4"
+    video.parent.mkdir(parents=True, exist_ok=True)
+    if not video.exists():
+        record_calibration_video(video, cfg)
+    calibrate_input(video, cfg.board, root / "calibration" / "out")
+    return FisheyeIntrinsics.load(root / "calibration" / "out" / "camera_intrinsics.json")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=7)
@@ -144,6 +159,8 @@ def main() -> int:
     ap.add_argument("--root", type=Path, default=None)
     ap.add_argument("--reuse", action="store_true", help="reuse sessions already synthesized in --root")
     ap.add_argument("--extend-map", action="store_true", help="add demo keyframes to the map (map as initialization)")
+    ap.add_argument("--self-calibrate", action="store_true",
+                    help="also run with intrinsics from `umi calibrate-camera` on a virtual calibration video")
     args = ap.parse_args()
     slam = SlamConfig(extend_map_with_demos=args.extend_map)
     root = args.root or Path(tempfile.mkdtemp(prefix="umi_slam_bench_"))
@@ -153,7 +170,13 @@ def main() -> int:
                          unusable_demos=(0,) if args.unusable_s > 0 and args.demos else None)
     print(f"== one gripper, {single.task}, seed {args.seed}, {args.demos} demos "
           f"(demo 0 with a {args.unusable_s} s {args.unusable_kind} stretch)")
-    report(run_slam(single, args.reuse, slam))
+    base = report(run_slam(single, args.reuse, slam))
+    if args.self_calibrate:
+        intr = self_calibrated_intrinsics(root, args.seed)
+        print(f"== the same session with self-calibrated intrinsics (fx {intr.fx:.2f}, cx {intr.cx:.2f}, cy {intr.cy:.2f})")
+        cal = report(run_slam(single, True, replace(slam, intrinsics=intr)))
+        print(f"self-calibrated minus true intrinsics: {cal['pos_mm'] - base['pos_mm']:+.2f} mm, "
+              f"{cal['rot_deg'] - base['rot_deg']:+.3f} deg (issue J: within 1 mm)")
     if not args.no_bimanual:
         bi = SynthConfig(task="box_lift", scene=f"bench_box_s{args.seed}", demos=max(1, args.demos // 2),
                          seed=args.seed, grippers=2, data_root=root)

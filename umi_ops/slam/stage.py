@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 from umi_ops import se3
 from umi_ops.artifacts import write_text_atomic
+from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import GripperGeometry, TagConfig
 from umi_ops.markers.stage import scene_intrinsics
 from umi_ops.slam.features import SiftExtractor, image_mask, iter_frames
@@ -123,6 +124,7 @@ class SlamConfig:
     smooth: SmoothOptions = field(default_factory=SmoothOptions)
     workers: int = 2
     extend_map_with_demos: bool = False  # add demo keyframes to the map (see build_map)
+    intrinsics: FisheyeIntrinsics | None = None  # overrides the scene's camera_intrinsics.json
 
 
 MASK_NAMES = ("slam_mask.png", "masks/mask_slam_mask.png", "masks/slam_mask.png")
@@ -222,7 +224,11 @@ def map_scene(
     if not rows:
         summary["reason"] = "no usable mapping video in the scene (see videos.role / videos.error)"
     else:
-        intr, _ = scene_intrinsics(scene_dir, int(rows[0]["width"]), int(rows[0]["height"]))
+        w, h = int(rows[0]["width"]), int(rows[0]["height"])
+        if cfg.intrinsics is not None:
+            intr = cfg.intrinsics if (cfg.intrinsics.width, cfg.intrinsics.height) == (w, h) else cfg.intrinsics.scaled(w, h)
+        else:
+            intr, _ = scene_intrinsics(scene_dir, w, h)
         excluded, _ = load_slam_mask(scene_dir)
         mask = image_mask(intr, excluded)
         ext = [(r["video_id"], Path(r["path"])) for r in videos.to_pylist()
