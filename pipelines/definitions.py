@@ -8,7 +8,7 @@ from dagster import Definitions
 from pipelines.assets.catalog import episode_catalog
 from pipelines.assets.ingest import raw_videos, video_timestamps
 from pipelines.assets.markers import gripper_calibration, tag_detections
-from pipelines.assets.slam import localized_trajectories, scene_map
+from pipelines.assets.slam import camera_calibration, localized_trajectories, scene_map
 from pipelines.checks import CHECKS
 from pipelines.io import ParquetIOManager
 from pipelines.jobs import catalog_job, scene_job
@@ -16,7 +16,7 @@ from pipelines.resources import UmiData
 from pipelines.sensors import catalog_after_scene_run, scene_folder_sensor
 
 defs = Definitions(
-    assets=[raw_videos, video_timestamps, tag_detections, gripper_calibration, scene_map, localized_trajectories,
+    assets=[raw_videos, video_timestamps, tag_detections, gripper_calibration, camera_calibration, scene_map, localized_trajectories,
             episode_catalog],
     asset_checks=CHECKS,
     jobs=[scene_job, catalog_job],

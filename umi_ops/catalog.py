@@ -27,6 +27,7 @@ VIEWS: dict[str, tuple[str, str | None]] = {
     "tag_detections": ("tag_detections", None),
     "gripper_calibrations": ("gripper_calibration", "gripper_calibrations"),
     "gripper_widths": ("gripper_calibration", "widths"),
+    "camera_calibrations": ("camera_calibration", None),
     "scene_maps": ("scene_map", "map_summary"),
     "map_keyframes": ("scene_map", "keyframes"),
     "trajectories": ("localized_trajectories", "trajectories"),

@@ -1,6 +1,8 @@
 """SLAM assets: ``scene_map`` (metric map from the mapping video) and ``localized_trajectories``
 (every demo frame in the map's world frame, visual-inertial)."""
 
+from typing import TYPE_CHECKING
+
 import pyarrow as pa
 from dagster import AssetExecutionContext, MetadataValue, Output, asset
 
@@ -8,10 +10,35 @@ from pipelines.metadata import markdown_counts, table_metadata
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
 
+if TYPE_CHECKING:
+    from umi_ops.slam.stage import SlamConfig
+
+
+@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io")
+def camera_calibration(context: AssetExecutionContext, umi: UmiData, raw_videos: pa.Table) -> Output[pa.Table]:
+    """The scene camera's intrinsics and IMU rotation from a board video in ``<scene>/calibration/``
+    (``umi calibrate-camera``), when there is one; otherwise the scene's ``camera_intrinsics.json`` is used."""
+    from umi_ops.slam.stage import calibrate_scene_camera
+
+    scene = context.partition_key
+    table = calibrate_scene_camera(scene, umi.scene_dir(scene), umi.path / "artifacts" / "camera_calibration" / scene)
+    r = table.to_pylist()[0]
+    (context.log.warning if r["status"] == "failed" else context.log.info)(
+        f"{scene}: camera calibration {r['status']}" + (f": {r['reason']}" if r["reason"] else ""))
+    return Output(table, metadata={"status": r["status"], "reason": r["reason"] or "",
+                                   "rms_px": float(r["rms_px"] or -1)})
+
+
+def _slam_config(camera_calibration: pa.Table) -> "SlamConfig":
+    from umi_ops.slam.stage import SlamConfig, calibrated_camera
+
+    intr, folder = calibrated_camera(camera_calibration)
+    return SlamConfig(intrinsics=intr, calibration_dir=folder)
+
 
 @asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io")
 def scene_map(
-    context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table]
+    context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table], camera_calibration: pa.Table
 ) -> Output[dict[str, pa.Table]]:
     """COLMAP map of the scene from its mapping video, in the table tag's metric world frame."""
     from umi_ops.slam.stage import map_scene
@@ -22,7 +49,7 @@ def scene_map(
     tmp.mkdir(parents=True, exist_ok=True)
     vt = video_timestamps
     out = map_scene(scene, umi.scene_dir(scene), vt["videos"], vt["frames"], vt["imu"], map_dir, work_root=tmp,
-                    progress=lambda m: context.log.info(f"{scene}: {m}"))
+                    config=_slam_config(camera_calibration), progress=lambda m: context.log.info(f"{scene}: {m}"))
     s = out["map_summary"].to_pylist()[0]
     if s["status"] != "ok":
         context.log.error(f"{scene}: mapping failed: {s['reason']}")
@@ -43,7 +70,7 @@ def scene_map(
 @asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io")
 def localized_trajectories(
     context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table],
-    scene_map: dict[str, pa.Table],
+    scene_map: dict[str, pa.Table], camera_calibration: pa.Table,
 ) -> Output[dict[str, pa.Table]]:
     """Every demo frame's camera and TCP pose in the world frame, with its state (tracked/inertial/lost)."""
     from umi_ops.slam.stage import localize_scene, scene_pictures
@@ -52,7 +79,7 @@ def localized_trajectories(
     vt = video_timestamps
     folder = umi.path / "artifacts" / "localized_trajectories" / scene
     out = localize_scene(scene, umi.scene_dir(scene), vt["videos"], vt["frames"], vt["imu"], scene_map["map_summary"],
-                         folder / "camera_trajectories",
+                         folder / "camera_trajectories", config=_slam_config(camera_calibration),
                          progress=lambda v, d, n: context.log.info(f"{scene}: localized {v} ({d}/{n} videos)"))
     loc = out["localization"]
     for r in loc.to_pylist():

@@ -125,6 +125,7 @@ class SlamConfig:
     workers: int = 2
     extend_map_with_demos: bool = False  # add demo keyframes to the map (see build_map)
     intrinsics: FisheyeIntrinsics | None = None  # overrides the scene's camera_intrinsics.json
+    calibration_dir: Path | None = None  # where imu_camera_alignment.json is looked for (default: the scene)
 
 
 MASK_NAMES = ("slam_mask.png", "masks/mask_slam_mask.png", "masks/slam_mask.png")
@@ -236,7 +237,7 @@ def map_scene(
         try:
             sm = build_map([(r["video_id"], Path(r["path"])) for r in rows], intr, map_dir, tags=cfg.tags, mask=mask,
                            extension_videos=ext,
-                           accel_at=_accel_lookup(imu, frames, load_imu_alignment(scene_dir)), opts=cfg.mapping, work_root=work_root,
+                           accel_at=_accel_lookup(imu, frames, load_imu_alignment(cfg.calibration_dir or scene_dir)), opts=cfg.mapping, work_root=work_root,
                            progress=progress)
         except MappingError as e:
             summary["reason"] = str(e)
@@ -366,7 +367,7 @@ def localize_scene(
     cfg = config or SlamConfig()
     ms = map_summary.to_pylist()[0]
     demos = [r for r in videos.to_pylist() if r["status"] == "ok" and r["role"] == "demo" and r["n_frames"]]
-    alignment = load_imu_alignment(scene_dir)
+    alignment = load_imu_alignment(cfg.calibration_dir or scene_dir)
     jobs: list[_VideoJob] = []
     for r in demos:
         fr = _rows_of(frames, r["video_id"]).sort_by("frame_idx")
@@ -460,3 +461,63 @@ def scene_pictures(scene: str, scene_dir: Path, pictures_dir: Path, videos: pa.T
                                       float(fps[0]) if fps else 30.0,
                                       f"scene {scene}: TCP error against ground truth (no alignment)")
     return out
+
+
+CAMERA_CALIBRATION_SCHEMA = pa.schema([
+    pa.field("scene", pa.string(), nullable=False),
+    pa.field("status", pa.string(), nullable=False),  # ok | none | failed
+    pa.field("reason", pa.string()),
+    pa.field("source", pa.string()),
+    pa.field("fx", pa.float64()), pa.field("fy", pa.float64()), pa.field("cx", pa.float64()), pa.field("cy", pa.float64()),
+    pa.field("rms_px", pa.float64()),
+    pa.field("n_views", pa.int32()),
+    pa.field("imu_alignment", pa.bool_()),
+    pa.field("out_dir", pa.string()),
+])
+
+CALIBRATION_FOLDER = "calibration"
+
+
+def calibrate_scene_camera(scene: str, scene_dir: Path, out_dir: Path) -> pa.Table:
+    """Calibrate the scene's camera from ``<scene>/calibration/`` when the user put a board video
+    (or images) there with a ``board.yaml`` (``board: charuco|chessboard, squares: 7x5,
+    square_size: 0.03, marker_size: 0.022, dictionary: DICT_4X4_50``). One row: ``ok`` with the
+    fit, ``none`` (no such folder: the scene's intrinsics file is used) or ``failed`` and why."""
+    import yaml
+
+    from umi_ops.camera.calibrate import CalibrationError, board_from_options, calibrate_input
+
+    row: dict[str, object] = {f.name: None for f in CAMERA_CALIBRATION_SCHEMA}
+    row.update(scene=scene, status="none", out_dir=str(out_dir))
+    folder = Path(scene_dir) / CALIBRATION_FOLDER
+    spec_path = folder / "board.yaml"
+    if not spec_path.exists():
+        row["reason"] = f"no {CALIBRATION_FOLDER}/board.yaml in the scene: its camera_intrinsics.json is used"
+        return pa.Table.from_pylist([row], schema=CAMERA_CALIBRATION_SCHEMA)
+    try:
+        spec = yaml.safe_load(spec_path.read_text()) or {}
+        board = board_from_options(str(spec.get("board", "charuco")), str(spec.get("squares", "7x5")),
+                                   float(spec.get("square_size", 0.03)), spec.get("marker_size"),
+                                   str(spec.get("dictionary", "DICT_4X4_50")))
+        videos = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".mp4", ".mov"))
+        source = videos[0] if videos else folder
+        cal = calibrate_input(source, board, out_dir)
+    except (CalibrationError, ValueError, OSError, yaml.YAMLError) as e:
+        row.update(status="failed", reason=f"{spec_path.parent}: {e}")
+        return pa.Table.from_pylist([row], schema=CAMERA_CALIBRATION_SCHEMA)
+    intr = cal.result.intrinsics
+    row.update(status="ok", source=str(source), fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy,
+               rms_px=float(cal.result.rms_px), n_views=len(cal.result.views), imu_alignment=cal.alignment is not None,
+               reason=cal.alignment_note)
+    return pa.Table.from_pylist([row], schema=CAMERA_CALIBRATION_SCHEMA)
+
+
+def calibrated_camera(calibration: pa.Table | None) -> tuple[FisheyeIntrinsics | None, Path | None]:
+    """The intrinsics and the folder (for ``imu_camera_alignment.json``) of an ``ok`` calibration row."""
+    if calibration is None or not calibration.num_rows:
+        return None, None
+    r = calibration.to_pylist()[0]
+    if r["status"] != "ok":
+        return None, None
+    out = Path(r["out_dir"])
+    return FisheyeIntrinsics.load(out / "camera_intrinsics.json"), out
