@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/slam_accuracy.py [--seed 7] [--demos 4] [--unusable-s 0.3]
-        [--unusable-kind blank] [--no-bimanual] [--root DIR] [--reuse] [--extend-map]
+        [--unusable-kind blank] [--no-bimanual] [--root DIR] [--reuse] [--no-extend-map] [--self-calibrate]
 
 Synthesizes (in ``--root``, default a temporary folder) a one-gripper ``cup_arrangement``
 session at 640x480 whose demo 0 has an unusable stretch (a blank surface for 0.3 s), and a
@@ -158,11 +158,12 @@ def main() -> int:
     ap.add_argument("--no-bimanual", action="store_true")
     ap.add_argument("--root", type=Path, default=None)
     ap.add_argument("--reuse", action="store_true", help="reuse sessions already synthesized in --root")
-    ap.add_argument("--extend-map", action="store_true", help="add demo keyframes to the map (map as initialization)")
+    ap.add_argument("--no-extend-map", action="store_true",
+                    help="map from the mapping video alone (default: demo keyframes extend the map)")
     ap.add_argument("--self-calibrate", action="store_true",
                     help="also run with intrinsics from `umi calibrate-camera` on a virtual calibration video")
     args = ap.parse_args()
-    slam = SlamConfig(extend_map_with_demos=args.extend_map)
+    slam = SlamConfig(extend_map_with_demos=not args.no_extend_map)
     root = args.root or Path(tempfile.mkdtemp(prefix="umi_slam_bench_"))
     print(f"data root {root}")
     single = SynthConfig(task="cup_arrangement", scene=f"bench_cup_s{args.seed}", demos=args.demos, seed=args.seed,

@@ -123,7 +123,7 @@ class SlamConfig:
     localize: LocalizeOptions = field(default_factory=LocalizeOptions)
     smooth: SmoothOptions = field(default_factory=SmoothOptions)
     workers: int = 2
-    extend_map_with_demos: bool = False  # add demo keyframes to the map (see build_map)
+    extend_map_with_demos: bool = True  # add demo keyframes to the map (see build_map): 1.7 -> 1.2 mm
     intrinsics: FisheyeIntrinsics | None = None  # overrides the scene's camera_intrinsics.json
     calibration_dir: Path | None = None  # where imu_camera_alignment.json is looked for (default: the scene)
 
