@@ -32,7 +32,7 @@ U8 = NDArray[np.uint8]
 
 @dataclass(frozen=True)
 class LocalizeOptions:
-    refresh_every: int = 3
+    refresh_every: int = 5
     min_tracked: int = 80  # fewer KLT-tracked points than this: refresh with SIFT now
     min_inliers: int = 25  # fewer inliers than this: no visual pose for the frame
     max_error_px: float = 2.5
@@ -40,6 +40,7 @@ class LocalizeOptions:
     search_radius_px: float = 30.0
     relocalize_every: int = 3  # while lost, try a global relocalization every this many frames
     recover_frames: int = 15  # after a loss, first search around the last good pose this many frames
+    max_points: int = 300  # map points followed from frame to frame (spread over the image)
     near_keyframes: int = 6
     max_track_age: int = 12  # frames a KLT track may go without a descriptor match
     seed: int = 0
@@ -85,6 +86,15 @@ class MapIndex:
         self.axes = np.array([T[:3, 2] for T in self.kf_pose])
         self.all_desc = np.concatenate(self.kf_desc)
         self.all_pidx = np.concatenate(self.kf_pidx)
+        # One descriptor per map point (the mean of its observations) for relocalization
+        # against the whole map: as many rows as points, not as observations.
+        order = np.argsort(self.all_pidx, kind="stable")
+        pid_sorted = self.all_pidx[order]
+        starts = np.flatnonzero(np.r_[True, pid_sorted[1:] != pid_sorted[:-1]])
+        sums = np.add.reduceat(self.all_desc[order].astype(np.float64), starts, axis=0)
+        counts = np.diff(np.r_[starts, len(order)])[:, None]
+        self.point_desc = (sums / counts).astype(np.float32)
+        self.point_pidx = pid_sorted[starts]
         # Exact matching: FLANN's randomized trees would make relocalization non-deterministic.
         self.matcher = cv2.BFMatcher(cv2.NORM_L2)
         scale = float(np.median(np.linalg.norm(self.centers - self.centers.mean(0), axis=1))) or 1.0
@@ -179,15 +189,31 @@ def _global_match(query: Features, index: MapIndex, ratio: float) -> tuple[NDArr
     """Matches between query keypoints and every map observation (exact nearest neighbours)."""
     if len(query) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    knn = index.matcher.knnMatch(query.desc.astype(np.float32), index.all_desc, k=6)
+    knn = index.matcher.knnMatch(query.desc.astype(np.float32), index.point_desc, k=2)
     n = len(query)
-    cand = np.full((n, 6), -1, np.int64)
-    dist = np.full((n, 6), np.inf)
+    cand = np.full((n, 2), -1, np.int64)
+    dist = np.full((n, 2), np.inf)
     for qi, ms in enumerate(knn):
         for c, m in enumerate(ms):
             cand[qi, c] = m.trainIdx
             dist[qi, c] = m.distance
-    return _pick(np.arange(n, dtype=np.int64), cand, dist, index.all_pidx, ratio, MAX_DESC_DIST)
+    return _pick(np.arange(n, dtype=np.int64), cand, dist, index.point_pidx, ratio, MAX_DESC_DIST)
+
+
+def _spread(xy: FloatArray, age: NDArray[np.int64], n: int, shape: tuple[int, ...]) -> NDArray[np.int64]:
+    """At most ``n`` of the points, spread over the image (a 10x8 grid, youngest tracks first)."""
+    if len(xy) <= n:
+        return np.arange(len(xy))
+    h, w = shape[:2]
+    cell = (np.clip(xy[:, 1] * 8 // h, 0, 7) * 10 + np.clip(xy[:, 0] * 10 // w, 0, 9)).astype(np.int64)
+    order = np.lexsort((age, cell))
+    c = cell[order]
+    first = np.r_[0, np.flatnonzero(c[1:] != c[:-1]) + 1]
+    rank = np.arange(len(c)) - np.repeat(first, np.diff(np.r_[first, len(c)]))
+    for cap in range(1, len(c) + 1):
+        if (rank < cap).sum() >= n:
+            break
+    return np.sort(order[rank < cap])
 
 
 def localize_frames(
@@ -271,6 +297,8 @@ def localize_frames(
                 pose = T
                 rms = float(np.sqrt(np.mean(err[good] ** 2)))
                 t_xy, t_pid, t_age = t_xy[good], t_pid[good], t_age[good]
+                keep = _spread(t_xy, t_age, opts.max_points, gray.shape)
+                t_xy, t_pid, t_age = t_xy[keep], t_pid[keep], t_age[keep]
         if pose is None:
             t_xy, t_pid, t_age = t_xy[:0], t_pid[:0], t_age[:0]
             T_prev = T_prev2 = None
