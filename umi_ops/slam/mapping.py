@@ -64,7 +64,8 @@ class MapOptions:
     min_registered_fraction: float = 0.6
     min_tag_views: int = 2
     seed: int = 0
-    threads: int = 2
+    threads: int = 1  # SfM threads: with more, COLMAP's global SfM is not bit-for-bit repeatable
+    match_threads: int = 2
     ba_global_ratio: float = 1.1  # COLMAP's global bundle adjustment each time the model grows this much
     extension_keyframes: int = 12
     mapper: str = "global"  # COLMAP's global SfM (GLOMAP), or "incremental"
@@ -458,7 +459,7 @@ def _sfm(
     finally:
         db.close()
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = opts.threads
+    matching.num_threads = opts.match_threads
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = opts.seed
     pairing = pycolmap.SequentialPairingOptions()
