@@ -65,7 +65,7 @@ class MapOptions:
     min_tag_views: int = 2
     seed: int = 0
     threads: int = 1  # SfM threads: with more, COLMAP's global SfM is not bit-for-bit repeatable
-    match_threads: int = 2
+    match_threads: int = 1  # with more, pairs reach the database in thread order and the SfM result varies
     ba_global_ratio: float = 1.1  # COLMAP's global bundle adjustment each time the model grows this much
     extension_keyframes: int = 12
     mapper: str = "global"  # COLMAP's global SfM (GLOMAP), or "incremental"
