@@ -417,7 +417,8 @@ def load_map(map_dir: Path) -> SceneMap:
     if not (map_dir / "map.json").exists():
         raise FileNotFoundError(f"{map_dir}: no scene map here (map.json missing)")
     rec = pycolmap.Reconstruction(str(map_dir / "colmap"))
-    z = np.load(map_dir / "keyframes.npz")
+    with np.load(map_dir / "keyframes.npz") as npz:
+        z = {k: npz[k] for k in npz.files}  # decompress each array once (NpzFile reads lazily)
     offsets = np.concatenate([[0], np.cumsum(z["counts"])])
     kfs = []
     for i, name in enumerate(z["names"]):
