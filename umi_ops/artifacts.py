@@ -47,6 +47,16 @@ def write_text_atomic(path: Path, text: str) -> Path:
     return _replace_atomically(path, lambda tmp: Path(tmp).write_text(text))
 
 
+def write_bytes_atomic(path: Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    return _replace_atomically(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def write_with_atomic(path: Path, write: Callable[[str], object]) -> Path:
+    """``write(tmp)`` writes the file under a temporary name; it then replaces ``path`` atomically."""
+    return _replace_atomically(Path(path), write)
+
+
 def artifact_path(root: Path, asset: str, scene: str, table: str | None = None) -> Path:
     base = Path(root) / "artifacts" / asset
     return base / scene / f"{table}.parquet" if table else base / f"{scene}.parquet"

@@ -18,22 +18,23 @@ def _digests(root: Path, scene: str) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
 
-@pytest.fixture()
-def data_root(tmp_path: Path, tiny_session, monkeypatch: pytest.MonkeyPatch) -> Path:
+def _root_with(session, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A data root whose scene ``first`` is a copy of ``session``; UMI_DATA and DAGSTER_HOME point there."""
     root = tmp_path / "umi_data"
-    shutil.copytree(tiny_session.scene_dir, root / "sessions" / "first")
+    shutil.copytree(session.scene_dir, root / "sessions" / "first")
     monkeypatch.setenv("UMI_DATA", str(root))
     monkeypatch.setenv("DAGSTER_HOME", str(tmp_path / "dagster_home"))
     return root
+
+
+@pytest.fixture()
+def data_root(tmp_path: Path, tiny_session, monkeypatch: pytest.MonkeyPatch) -> Path:
+    return _root_with(tiny_session, tmp_path, monkeypatch)
 
 
 @pytest.fixture()
 def slam_root(tmp_path: Path, slam_session, monkeypatch: pytest.MonkeyPatch) -> Path:
-    root = tmp_path / "umi_data"
-    shutil.copytree(slam_session.scene_dir, root / "sessions" / "first")
-    monkeypatch.setenv("UMI_DATA", str(root))
-    monkeypatch.setenv("DAGSTER_HOME", str(tmp_path / "dagster_home"))
-    return root
+    return _root_with(slam_session, tmp_path, monkeypatch)
 
 
 def test_umi_run_scene_then_sql(slam_root: Path) -> None:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -29,7 +28,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from umi_ops.artifacts import write_text_atomic
+from umi_ops.artifacts import write_bytes_atomic, write_text_atomic
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 
 FloatArray = NDArray[np.float64]
@@ -766,21 +765,6 @@ def draw_calibration(result: CalibrationResult, scale: float = 20.0) -> NDArray[
     return img
 
 
-def _write_bytes_atomic(path: Path, data: bytes) -> Path:
-    """``data`` to ``path`` through a temporary file in the same folder, fsynced, renamed."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def write_calibration(result: CalibrationResult, out_dir: str | os.PathLike[str]) -> dict[str, Path]:
     """Write ``camera_intrinsics.json`` (UMI's layout), ``calibration_report.json`` and
     ``calibration.png`` into ``out_dir``, each atomically. Returns the paths by kind."""
@@ -795,7 +779,7 @@ def write_calibration(result: CalibrationResult, out_dir: str | os.PathLike[str]
     ok, buf = cv2.imencode(".png", draw_calibration(result))
     if not ok:
         raise RuntimeError("PNG encoding failed")
-    png = _write_bytes_atomic(out / "calibration.png", buf.tobytes())
+    png = write_bytes_atomic(out / "calibration.png", buf.tobytes())
     return {"intrinsics": intr_path, "report": report_path, "picture": png}
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from umi_ops.artifacts import write_text_atomic
+from umi_ops.numeric import golden_section
 
 FloatArray = NDArray[np.float64]
 
@@ -173,22 +173,6 @@ def _fit_rotation(w_cam: FloatArray, w_imu: FloatArray, weights: FloatArray) -> 
     return R, bias, rms
 
 
-def _golden(f: Callable[[float], float], a: float, b: float, tol: float) -> float:
-    g = (np.sqrt(5) - 1) / 2
-    c, d = b - g * (b - a), a + g * (b - a)
-    fc, fd = f(c), f(d)
-    while b - a > tol:
-        if fc < fd:
-            b, d, fd = d, c, fc
-            c = b - g * (b - a)
-            fc = f(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + g * (b - a)
-            fd = f(d)
-    return (a + b) / 2
-
-
 def align_imu_camera(
     frame_t_s: FloatArray,
     R_cam_board: FloatArray,
@@ -265,7 +249,7 @@ def align_imu_camera(
     k = int(np.argmin(res))
     lo = float(near[max(k - 1, 0)])
     hi = float(near[min(k + 1, len(near) - 1)])
-    fine = _golden(residual, lo, hi, 1e-6)
+    fine = golden_section(residual, lo, hi, tol=1e-6)
     R, bias, rms = _fit_rotation(w_cam, w_imu_at(fine), weights)
     used = weights > 0
     in_span = (gt >= ta[used].min() + fine) & (gt <= tb[used].max() + fine)

@@ -35,6 +35,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from umi_ops.gopro.klv import KLVError, decode_numeric, decode_strings, parse_klv
 from umi_ops.gopro.mp4 import read_movie, telemetry_payloads
+from umi_ops.numeric import golden_section
 
 __all__ = [
     "Agreement",
@@ -323,24 +324,6 @@ def fit_axes(rv_vis: F64, rv_ref: F64) -> F64:
     """Camera-from-reference rotation M (3, 3) with ``rv_vis ≈ M @ rv_ref`` (Kabsch on
     rotation vectors); identity when the reference's axes are the camera's."""
     return kabsch(rv_ref, rv_vis)
-
-
-def golden_section(fun: Callable[[float], float], lo: float, hi: float, iters: int = 30) -> float:
-    """Minimiser of a unimodal ``fun`` on [lo, hi]."""
-    g = (np.sqrt(5.0) - 1.0) / 2.0
-    a, b = lo, hi
-    c, d = b - g * (b - a), a + g * (b - a)
-    fc, fd = fun(c), fun(d)
-    for _ in range(iters):
-        if fc < fd:
-            b, d, fd = d, c, fc
-            c = b - g * (b - a)
-            fc = fun(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + g * (b - a)
-            fd = fun(d)
-    return (a + b) / 2.0
 
 
 def fit_focal(

@@ -5,8 +5,6 @@ Matplotlib with the Agg backend (no display needed); files are written atomicall
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -19,24 +17,17 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from matplotlib.figure import Figure
 
+from umi_ops.artifacts import write_with_atomic
 from umi_ops.slam.evaluate import VideoErrors
 
 __all__ = ["error_picture", "map_picture"]
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
+        return write_with_atomic(Path(path), lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
 
 
 def map_picture(path: Path, points: np.ndarray, keyframes: pa.Table, trajectories: pa.Table,
