@@ -106,3 +106,20 @@ def test_mapping_without_tag_says_why(ingested, tmp_path: Path) -> None:
     assert s["status"] == "failed" and "table tag (id 21)" in s["reason"]
     assert not (tmp_path / "map").exists()
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def test_scene_without_a_mask_file_learns_the_gripper(ingested, tmp_path: Path) -> None:
+    """No slam_mask.png: the static pixels (the gripper) are excluded, learned from the videos."""
+    import cv2
+
+    from umi_ops.slam.features import learn_static_mask
+
+    scene_dir, res = ingested
+    paths = [Path(r["path"]) for r in res.videos.to_pylist() if r["role"] in ("mapping", "demo")]
+    learned = learn_static_mask(paths, (240, 320)) > 127
+    truth = cv2.imread(str(scene_dir / "masks" / "mask_gripper_only.png"), cv2.IMREAD_GRAYSCALE)
+    truth = cv2.resize(truth, (320, 240), interpolation=cv2.INTER_NEAREST) > 127
+    lens = cv2.resize(cv2.imread(str(scene_dir / "masks" / "mask_lens.png"), cv2.IMREAD_GRAYSCALE), (320, 240),
+                      interpolation=cv2.INTER_NEAREST) > 127
+    assert (learned & truth).sum() / truth.sum() > 0.7  # most of the gripper
+    assert (learned & lens & ~truth).sum() / (lens & ~truth).sum() < 0.35  # most of the world stays usable

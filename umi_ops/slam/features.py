@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 
-__all__ = ["Features", "SiftExtractor", "image_mask", "iter_frames"]
+__all__ = ["Features", "SiftExtractor", "image_mask", "iter_frames", "learn_static_mask"]
 
 U8 = NDArray[np.uint8]
 F32 = NDArray[np.float32]
@@ -91,3 +91,32 @@ def iter_frames(path: Path | str, stride: int = 1) -> Iterator[tuple[int, U8]]:
         for k, frame in enumerate(container.decode(stream)):
             if k % stride == 0:
                 yield k, np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
+
+
+def learn_static_mask(paths: list[Path], shape: tuple[int, int], every: int = 30, gap: int = 3,
+                      max_flow_px: float = 0.3) -> U8:
+    """An exclusion mask (255 = ignore, UMI's ``slam_mask`` convention) for a camera without
+    one: the pixels that do not move while the world does (the gripper, rigid to the camera).
+
+    Dense optical flow (Farneback, half resolution) between frame ``k`` and ``k + gap`` every
+    ``every`` frames of ``paths``; a pixel whose median flow stays under ``max_flow_px`` (at half
+    resolution) is static. Closed and dilated by a few pixels. Mirrors reflect the moving world
+    and are not found this way."""
+    h, w = shape
+    hw = (max(w // 2, 1), max(h // 2, 1))
+    mags: list[NDArray[np.float32]] = []
+    for path in paths:
+        prev: U8 | None = None
+        for k, gray in iter_frames(path):
+            if k % every == 0:
+                prev = np.asarray(cv2.resize(gray, hw, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+            elif k % every == gap and prev is not None:
+                cur = cv2.resize(gray, hw, interpolation=cv2.INTER_AREA)
+                flow = cv2.calcOpticalFlowFarneback(prev, cur, None, 0.5, 3, 15, 3, 5, 1.2, 0)
+                mags.append(np.linalg.norm(flow, axis=2).astype(np.float32))
+    if len(mags) < 5:
+        return np.zeros((h, w), np.uint8)
+    static = (np.median(np.array(mags), axis=0) < max_flow_px).astype(np.uint8) * 255
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    static = np.asarray(cv2.dilate(cv2.morphologyEx(static, cv2.MORPH_CLOSE, kernel), kernel), dtype=np.uint8)
+    return np.asarray(cv2.resize(static, (w, h), interpolation=cv2.INTER_NEAREST), dtype=np.uint8)

@@ -33,7 +33,7 @@ from umi_ops.artifacts import write_text_atomic
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import GripperGeometry, TagConfig
 from umi_ops.markers.stage import scene_intrinsics
-from umi_ops.slam.features import SiftExtractor, image_mask, iter_frames
+from umi_ops.slam.features import SiftExtractor, image_mask, iter_frames, learn_static_mask
 from umi_ops.slam.localize import LocalizeOptions, MapIndex, VisualPose, localize_frames
 from umi_ops.slam.mapping import MapOptions, MappingError, build_map, load_map
 from umi_ops.slam.smoother import SmoothOptions, smooth_video
@@ -129,6 +129,7 @@ class SlamConfig:
 
 
 MASK_NAMES = ("slam_mask.png", "masks/mask_slam_mask.png", "masks/slam_mask.png")
+LEARNED_MASK = "slam_mask_learned.png"  # beside the map, when the scene has no mask file
 
 
 def load_slam_mask(scene_dir: Path) -> tuple[NDArray[np.uint8] | None, str]:
@@ -231,6 +232,11 @@ def map_scene(
         else:
             intr, _ = scene_intrinsics(scene_dir, w, h)
         excluded, _ = load_slam_mask(scene_dir)
+        if excluded is None:  # no mask file: learn the gripper from pixels that never move
+            cams = [r for r in videos.to_pylist() if r["status"] == "ok" and r["role"] in ("mapping", "demo")]
+            excluded = learn_static_mask([Path(r["path"]) for r in cams], (h, w))
+            map_dir.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(map_dir.parent / LEARNED_MASK), excluded)
         mask = image_mask(intr, excluded)
         ext = [(r["video_id"], Path(r["path"])) for r in videos.to_pylist()
                if cfg.extend_map_with_demos and r["status"] == "ok" and r["role"] == "demo" and r["n_frames"]]
@@ -387,6 +393,9 @@ def localize_scene(
             rows.append(row)
     else:
         excluded, _ = load_slam_mask(scene_dir)
+        learned = Path(ms["map_dir"]).parent / LEARNED_MASK
+        if excluded is None and learned.exists():
+            excluded = np.asarray(cv2.imread(str(learned), cv2.IMREAD_GRAYSCALE), dtype=np.uint8)
         results: dict[str, tuple[pa.Table, dict[str, object]]] = {}
         if cfg.workers > 1 and len(jobs) > 1:
             with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn")) as ex:
