@@ -1,0 +1,79 @@
+"""Episode cutting on synthetic trajectory tables: trimming, splitting, bimanual sync, reasons."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+from umi_ops import se3
+from umi_ops.episodes.cut import EpisodeConfig, cut_episodes
+
+FPS = 30000 / 1001
+
+
+def _video(vid: str, status: str = "ok", pair: str | None = None, side: str | None = None,
+           error: str | None = None) -> dict:
+    return {"video_id": vid, "file_name": vid.split("/")[-1] + ".MP4", "role": "demo", "status": status,
+            "error": error, "pair_id": pair, "gripper_side": side}
+
+
+def _traj(vid: str, n: int, lost: list[range] = (), t0_ns: int = 0) -> tuple[list[dict], list[dict]]:
+    rows, widths = [], []
+    for k in range(n):
+        t = t0_ns + round(k * 1e9 / FPS)
+        state = "lost" if any(k in r for r in lost) else "tracked"
+        pose = {c: (None if state == "lost" else v) for c, v in
+                se3.pose_columns("tcp", se3.translation(0.001 * k, 0.0, 0.1)[None]).items()}
+        rows.append({"video_id": vid, "frame_idx": k, "t_ns": t, "state": state,
+                     **{c: (None if v is None else float(v[0])) for c, v in pose.items()}})
+        widths.append({"video_id": vid, "frame_idx": k, "t_ns": t, "gripper_width": 0.05, "width_state": "measured"})
+    return rows, widths
+
+
+def _cut(videos: list[dict], trajs: list[tuple[list[dict], list[dict]]], **cfg: float) -> dict[str, pa.Table]:
+    tr = pa.Table.from_pylist([r for t in trajs for r in t[0]])
+    wd = pa.Table.from_pylist([r for t in trajs for r in t[1]])
+    return cut_episodes("s", pa.Table.from_pylist(videos), tr, wd, EpisodeConfig(**cfg))
+
+
+def test_single_demo_is_one_episode_with_steps_at_10_hz() -> None:
+    out = _cut([_video("s/A")], [_traj("s/A", 300)])
+    (ep,) = out["episodes"].to_pylist()
+    assert ep["valid"] and ep["reject_reason"] is None and ep["n_grippers"] == 1
+    steps = out["steps"].to_pylist()
+    assert ep["n_steps"] == len(steps) == 100
+    # Each step takes the frame nearest to its time on the 10 Hz grid.
+    assert [s["frame_idx"] for s in steps[:4]] == [0, 3, 6, 9]
+    assert np.isclose(steps[10]["tcp_x"], 0.001 * steps[10]["frame_idx"])
+
+
+def test_lost_stretches_trim_split_and_reject_short_pieces() -> None:
+    # lost: the first 15 frames, 1 s in the middle, and 80 frames before the last 20
+    out = _cut([_video("s/A")], [_traj("s/A", 300, lost=[range(15), range(120, 150), range(200, 280)])])
+    eps = out["episodes"].to_pylist()
+    assert [e["valid"] for e in eps] == [True, True, False]
+    assert eps[0]["start_t_ns"] >= round(15 * 1e9 / FPS) - 50_000_000  # trimmed
+    assert "shorter than the minimum" in eps[2]["reject_reason"]
+    assert set(out["steps"].column("episode_id").to_pylist()) == {eps[0]["episode_id"], eps[1]["episode_id"]}
+
+
+def test_bimanual_pair_is_synchronized_and_unpaired_demos_say_why() -> None:
+    videos = [_video("s/L", pair="p0", side="left"), _video("s/R", pair="p0", side="right"),
+              _video("s/X", status="rejected", error="no demo of another camera overlaps it")]
+    out = _cut(videos, [_traj("s/R", 200, t0_ns=10_000_000), _traj("s/L", 200), _traj("s/X", 100)])
+    eps = {e["video_ids"]: e for e in out["episodes"].to_pylist()}
+    pair = eps["s/L,s/R"]  # robot 0 is the left gripper
+    assert pair["valid"] and pair["n_grippers"] == 2
+    steps = [s for s in out["steps"].to_pylist() if s["episode_id"] == pair["episode_id"]]
+    assert {s["robot_idx"] for s in steps} == {0, 1} and len(steps) == 2 * pair["n_steps"]
+    by = {(s["step_idx"], s["robot_idx"]): s for s in steps}
+    for k in range(pair["n_steps"]):
+        assert by[(k, 0)]["video_id"] == "s/L" and by[(k, 1)]["video_id"] == "s/R"
+    rej = eps["s/X"]
+    assert not rej["valid"] and "X.MP4: rejected" in rej["reject_reason"] and "overlaps" in rej["reject_reason"]
+
+
+def test_a_demo_that_is_all_lost_is_rejected_with_the_reason() -> None:
+    out = _cut([_video("s/A")], [_traj("s/A", 100, lost=[range(100)])])
+    (ep,) = out["episodes"].to_pylist()
+    assert not ep["valid"] and "no usable frame" in ep["reject_reason"] and out["steps"].num_rows == 0
