@@ -14,12 +14,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import av
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from umi_ops.camera.fisheye import FisheyeIntrinsics
+from umi_ops.markers.detect import iter_gray_frames
 
 __all__ = ["Features", "SiftExtractor", "image_mask", "iter_frames", "learn_static_mask"]
 
@@ -85,12 +85,9 @@ def image_mask(intr: FisheyeIntrinsics, excluded: U8 | None = None, max_theta_de
 
 def iter_frames(path: Path | str, stride: int = 1) -> Iterator[tuple[int, U8]]:
     """``(frame_idx, gray)`` of every ``stride``-th decoded frame of the video at ``path``."""
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        for k, frame in enumerate(container.decode(stream)):
-            if k % stride == 0:
-                yield k, np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
+    for k, gray in enumerate(iter_gray_frames(Path(path))):
+        if k % stride == 0:
+            yield k, gray
 
 
 def learn_static_mask(paths: list[Path], shape: tuple[int, int], every: int = 30, gap: int = 3,

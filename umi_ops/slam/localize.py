@@ -61,7 +61,6 @@ class MapIndex:
     def __init__(self, scene_map: SceneMap) -> None:
         rec = scene_map.reconstruction
         by_name = {kf.name: kf for kf in scene_map.keyframes}
-        self.points = np.zeros((0, 3))
         ids = sorted(rec.point3D_ids())
         index = {pid: i for i, pid in enumerate(ids)}
         self.points = np.array([rec.points3D[p].xyz for p in ids], dtype=np.float64).reshape(-1, 3)

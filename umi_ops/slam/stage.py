@@ -35,7 +35,7 @@ from umi_ops.config import GripperGeometry, TagConfig
 from umi_ops.markers.stage import scene_intrinsics
 from umi_ops.slam.features import SiftExtractor, image_mask, iter_frames, learn_static_mask
 from umi_ops.slam.localize import LocalizeOptions, MapIndex, VisualPose, localize_frames
-from umi_ops.slam.mapping import MapOptions, MappingError, build_map, load_map
+from umi_ops.slam.mapping import MapOptions, MappingError, SceneMap, build_map, load_map
 from umi_ops.slam.smoother import SmoothOptions, smooth_video
 
 __all__ = [
@@ -258,10 +258,7 @@ def map_scene(
     return {"map_summary": pa.Table.from_pylist([summary], schema=MAP_SUMMARY_SCHEMA), "keyframes": keyframes}
 
 
-def _keyframes_table(scene: str, sm: object) -> pa.Table:
-    from umi_ops.slam.mapping import SceneMap
-
-    assert isinstance(sm, SceneMap)
+def _keyframes_table(scene: str, sm: SceneMap) -> pa.Table:
     rec = sm.reconstruction
     names = {img.name: img for img in rec.images.values()}
     poses = np.array([sm.T_world_cam.get(k.name, np.full((4, 4), np.nan)) for k in sm.keyframes]).reshape(-1, 4, 4)
