@@ -51,10 +51,15 @@ def test_lost_stretches_trim_split_and_reject_short_pieces() -> None:
     # lost: the first 15 frames, 1 s in the middle, and 80 frames before the last 20
     out = _cut([_video("s/A")], [_traj("s/A", 300, lost=[range(15), range(120, 150), range(200, 280)])])
     eps = out["episodes"].to_pylist()
-    assert [e["valid"] for e in eps] == [True, True, False]
+    # In time order: a piece, the dropped stretch, a piece, the dropped stretch, a piece too short.
+    assert [e["episode_id"] for e in eps] == ["s:A-0", "s:A-lost0", "s:A-1", "s:A-lost1", "s:A-2"]
+    assert [e["valid"] for e in eps] == [True, False, True, False, False]
     assert eps[0]["start_t_ns"] >= round(15 * 1e9 / FPS) - 50_000_000  # trimmed
-    assert "shorter than the minimum" in eps[2]["reject_reason"]
-    assert set(out["steps"].column("episode_id").to_pylist()) == {eps[0]["episode_id"], eps[1]["episode_id"]}
+    assert "tracking lost for 30 frames (120-149)" in eps[1]["reject_reason"]
+    assert "s/A" in eps[1]["reject_reason"] and abs(eps[1]["duration_s"] - 29 / FPS) < 1e-6
+    assert "tracking lost for 80 frames (200-279)" in eps[3]["reject_reason"]
+    assert "shorter than the minimum" in eps[4]["reject_reason"]
+    assert set(out["steps"].column("episode_id").to_pylist()) == {"s:A-0", "s:A-1"}
 
 
 def test_bimanual_pair_is_synchronized_and_unpaired_demos_say_why() -> None:
@@ -77,3 +82,16 @@ def test_a_demo_that_is_all_lost_is_rejected_with_the_reason() -> None:
     out = _cut([_video("s/A")], [_traj("s/A", 100, lost=[range(100)])])
     (ep,) = out["episodes"].to_pylist()
     assert not ep["valid"] and "no usable frame" in ep["reject_reason"] and out["steps"].num_rows == 0
+
+
+def test_short_width_gaps_are_bridged_long_ones_split() -> None:
+    rows, widths = _traj("s/A", 300)
+    for w in widths:
+        if 60 <= w["frame_idx"] < 75 or 150 <= w["frame_idx"] < 210:  # 0.5 s and 2 s of unseen finger tags
+            w["gripper_width"], w["width_state"] = None, "unknown"
+    out = _cut([_video("s/A")], [(rows, widths)])
+    eps = out["episodes"].to_pylist()
+    assert [e["episode_id"] for e in eps] == ["s:A-0", "s:A-lost0", "s:A-1"]
+    assert "gripper width unknown for 60 frames (150-209)" in eps[1]["reject_reason"]
+    steps = [s for s in out["steps"].to_pylist() if s["episode_id"] == "s:A-0"]
+    assert all(s["gripper_width"] == 0.05 for s in steps) and any(60 <= s["frame_idx"] < 75 for s in steps)

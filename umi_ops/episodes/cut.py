@@ -1,12 +1,15 @@
 """Episode cutting: demonstrations (one video, or a synchronized pair) -> episodes and steps.
 
 A frame is usable when its trajectory state is ``tracked`` or ``inertial`` and its gripper
-width is known. Per demonstration:
+width is known (measured, or interpolated across at most ``max_width_gap_s`` of unseen finger
+tags). Per demonstration:
 
 - unusable frames at both ends are trimmed;
 - the usable run is split wherever the frames are unusable for longer than
   ``max_gap_s`` (shorter gaps keep the episode whole: the step grid takes the nearest usable
-  frame, which is at most half the gap away);
+  frame, which is at most half the gap away); the stretch between two pieces is a rejected
+  row ``<demo>-lost<m>`` that says which frames were dropped and why, so no demonstration time
+  disappears without a reason;
 - a piece shorter than ``min_duration_s`` becomes a rejected episode with the reason;
 - a demo without a usable frame, or whose video was rejected upstream (e.g. an unpaired
   bimanual demo), is one rejected episode with the reason.
@@ -65,6 +68,16 @@ class EpisodeConfig:
     min_duration_s: float = 1.0
     max_gap_s: float = 0.1
     max_sync_s: float = 1.0 / 60.0
+    # Gripper widths unknown (finger tags unseen) for at most this long between two measured
+    # ones are interpolated; longer stretches make the frames unusable.
+    max_width_gap_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.freq_hz > 0:
+            raise ValueError(f"freq_hz must be > 0, got {self.freq_hz}")
+        for name in ("min_duration_s", "max_gap_s", "max_sync_s", "max_width_gap_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass
@@ -77,12 +90,28 @@ class _Track:
     tcp: dict[str, NDArray[np.float64]]
 
 
-def _track(video_id: str, trajectories: pa.Table, widths: pa.Table) -> _Track:
+def _bridge(t_ns: NDArray[np.int64], width: NDArray[np.float64], max_gap_s: float) -> NDArray[np.float64]:
+    """Unknown widths between two known ones at most ``max_gap_s`` apart, linearly interpolated."""
+    known = np.isfinite(width)
+    if known.sum() < 2 or known.all():
+        return width
+    kt = t_ns[known]
+    j = np.searchsorted(kt, t_ns)
+    inner = ~known & (j > 0) & (j < len(kt))
+    jj = np.clip(j, 1, len(kt) - 1)
+    short = inner & ((kt[jj] - kt[jj - 1]) <= max_gap_s * 1e9)
+    out = width.copy()
+    out[short] = np.interp(t_ns[short], kt, width[known])
+    return out
+
+
+def _track(video_id: str, trajectories: pa.Table, widths: pa.Table, max_width_gap_s: float) -> _Track:
     tr = trajectories.filter(pc.field("video_id") == video_id).sort_by("frame_idx")
     wd = widths.filter(pc.field("video_id") == video_id)
     w_of = dict(zip(wd.column("frame_idx").to_pylist(), wd.column("gripper_width").to_pylist(), strict=True))
     fi = np.asarray(tr.column("frame_idx").to_numpy(), dtype=np.int64)
     width = np.array([np.nan if w_of.get(int(f)) is None else float(w_of[int(f)]) for f in fi], dtype=np.float64)
+    width = _bridge(np.asarray(tr.column("t_ns").to_numpy(), dtype=np.int64), width, max_width_gap_s)
     states = tr.column("state").to_pylist()
     usable = np.array([s in USABLE_STATES for s in states], dtype=bool) & np.isfinite(width)
     tcp = {c: np.array(tr.column(c).to_numpy(zero_copy_only=False), dtype=np.float64)
@@ -136,7 +165,11 @@ def _demo_episodes(scene: str, base_id: str, tracks: list[_Track], cfg: EpisodeC
     ok = np.all(rows >= 0, axis=0) & gap_ok
     episodes: list[dict[str, Any]] = []
     steps: list[dict[str, Any]] = []
-    for n, (a, b) in enumerate(_pieces(ok)):
+    pieces = _pieces(ok)
+    for m, ((_, b0), (a1, _)) in enumerate(zip(pieces[:-1], pieces[1:], strict=True)):
+        episodes.append(_gap(scene, f"{base_id}-lost{m}", tracks, int(grid[b0 - 1]), int(grid[a1]),
+                             rows[:, b0 - 1], rows[:, a1]))
+    for n, (a, b) in enumerate(pieces):
         eid = f"{base_id}-{n}"
         t0, t1 = int(grid[a]), int(grid[b - 1])
         dur = (t1 - t0) * 1e-9
@@ -153,10 +186,32 @@ def _demo_episodes(scene: str, base_id: str, tracks: list[_Track], cfg: EpisodeC
                 steps.append({"episode_id": eid, "step_idx": k - a, "robot_idx": r, "t_ns": int(grid[k]),
                               "video_id": tk.video_id, "frame_idx": int(tk.frame_idx[i]),
                               "gripper_width": float(tk.width[i]), **{c: float(v[i]) for c, v in tk.tcp.items()}})
+    episodes.sort(key=lambda e: (e["start_t_ns"], e["episode_id"]))
     if not episodes:
         episodes.append(_rejected(scene, f"{base_id}-0", tracks, "no stretch where every gripper is usable "
                                   f"(frames at most {cfg.max_sync_s * 1e3:.1f} ms apart)"))
     return episodes, steps
+
+
+def _gap(scene: str, eid: str, tracks: list[_Track], t0: int, t1: int, lo_rows: NDArray[np.int64],
+         hi_rows: NDArray[np.int64]) -> dict[str, Any]:
+    """A rejected row for the stretch between two pieces: the grid steps at ``t0`` and ``t1`` end and
+    start them, taking per track the frames at rows ``lo_rows`` and ``hi_rows``."""
+    parts, spans = [], []
+    for tk, lo, hi in zip(tracks, lo_rows, hi_rows, strict=True):
+        sel = np.zeros(len(tk.t_ns), dtype=bool)
+        sel[lo + 1:hi] = ~tk.usable[lo + 1:hi]
+        if sel.any():
+            f = tk.frame_idx[sel]
+            tracked = int((sel & np.isfinite(tk.tcp["tcp_x"])).sum())
+            what = "gripper width unknown" if tracked == sel.sum() else "tracking lost"
+            parts.append(f"{tk.video_id}: {what} for {int(sel.sum())} frames ({int(f[0])}-{int(f[-1])})")
+            spans.append((int(tk.t_ns[sel][0]), int(tk.t_ns[sel][-1])))
+    a, b = (min(x for x, _ in spans), max(y for _, y in spans)) if spans else (t0, t1)
+    return {"scene": scene, "episode_id": eid, "n_grippers": len(tracks), "video_ids": ",".join(t.video_id for t in tracks),
+            "start_t_ns": a, "end_t_ns": b, "duration_s": (b - a) * 1e-9, "n_steps": 0, "valid": False,
+            "reject_reason": f"dropped {(t1 - t0) * 1e-9:.2f} s between two episodes: "
+                             + ("; ".join(parts) or "the grippers' frames are more than the sync tolerance apart")}
 
 
 def _rejected(scene: str, eid: str, tracks: list[_Track] | list[str], reason: str) -> dict[str, Any]:
@@ -188,7 +243,8 @@ def cut_episodes(scene: str, videos: pa.Table, trajectories: pa.Table, widths: p
                                       "; ".join(f"{r['file_name']}: {r['status']}" + (f" ({r['error']})" if r["error"]
                                                                                       else "") for r in bad)))
             continue
-        e, s = _demo_episodes(scene, base, [_track(r["video_id"], trajectories, widths) for r in rows], cfg)
+        tracks = [_track(r["video_id"], trajectories, widths, cfg.max_width_gap_s) for r in rows]
+        e, s = _demo_episodes(scene, base, tracks, cfg)
         episodes += e
         steps += s
     return {"episodes": pa.Table.from_pylist(episodes, schema=EPISODES_SCHEMA),

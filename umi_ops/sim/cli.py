@@ -23,6 +23,15 @@ _UNUSABLE_DEMOS_OPTION = typer.Option(
 )
 
 
+def _indices(text: str, option: str) -> tuple[int, ...]:
+    from umi_ops.sim.session import SynthError
+
+    try:
+        return tuple(int(d) for d in text.split(",") if d.strip())
+    except ValueError:
+        raise SynthError(f"{option} must be comma-separated demo indices, got {text!r}") from None
+
+
 def main(
     task: str = typer.Option("cup_arrangement", help="Virtual task (cup_arrangement, box_lift)."),
     scene: str = typer.Option("demo_cup", help="Scene folder name under $UMI_DATA/sessions/."),
@@ -38,6 +47,8 @@ def main(
     unusable_s: float = _UNUSABLE_S_OPTION,
     unusable_kind: str = _UNUSABLE_KIND_OPTION,
     unusable_demos: str | None = _UNUSABLE_DEMOS_OPTION,
+    reach_out_demos: str = typer.Option(
+        "", help="Comma-separated demo indices that end with a reach past a robot's workspace (a planted fault)."),
     contact_sheet: Path | None = _SHEET_OPTION,
     no_sheet: bool = typer.Option(False, "--no-contact-sheet", help="Skip the contact sheet."),
     data_root: Path | None = _ROOT_OPTION,
@@ -48,17 +59,12 @@ def main(
     from umi_ops.sim.session import SynthConfig, SynthError, synthesize
 
     try:
-        only = None
-        if unusable_demos is not None:
-            try:
-                only = tuple(int(d) for d in unusable_demos.split(",") if d.strip())
-            except ValueError:
-                raise SynthError(f"--unusable-demos must be comma-separated demo indices, got {unusable_demos!r}") from None
+        only = None if unusable_demos is None else _indices(unusable_demos, "--unusable-demos")
         cfg = SynthConfig(
             task=task, scene=scene, demos=demos, seed=seed, grippers=grippers, width=width, height=height,
             fps=Fraction(fps), mirrors=mirrors, workers=workers, overwrite=overwrite,
             data_root=resolve_root(data_root), unusable_s=unusable_s, unusable_kind=unusable_kind,
-            unusable_demos=only,
+            unusable_demos=only, reach_out_demos=_indices(reach_out_demos, "--reach-out-demos"),
         )
     except (SynthError, ValueError, ZeroDivisionError) as e:
         typer.echo(f"error: {e}", err=True)

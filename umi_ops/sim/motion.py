@@ -169,6 +169,21 @@ def spline_motion(
     return DenseTrajectory(t=t, p_tcp=eye, R=R, width=np.full(n, width))
 
 
+def append_excursion(traj: DenseTrajectory, target: FloatArray, travel_s: float = 1.6, hold_s: float = 0.6
+                     ) -> DenseTrajectory:
+    """``traj`` followed by a trip of its last TCP pose to ``target`` (world, m) and back: minimum-jerk
+    out and back, ``hold_s`` there and after the return; orientation and width held. A planted fault
+    (a demonstrator reaching past where a robot could follow)."""
+    p0, R0, w0 = traj.p_tcp[-1], traj.R[-1], traj.width[-1]
+    n = round((2 * travel_s + 2 * hold_s) * DENSE_RATE_HZ)
+    t = np.arange(1, n + 1) / DENSE_RATE_HZ
+    s = min_jerk(t / travel_s) - min_jerk((t - travel_s - hold_s) / travel_s)
+    p = p0 + s[:, None] * (np.asarray(target, dtype=float) - p0)
+    return DenseTrajectory(t=np.r_[traj.t, traj.t[-1] + t], p_tcp=np.vstack([traj.p_tcp, p]),
+                           R=np.concatenate([traj.R, np.repeat(R0[None], n, axis=0)]),
+                           width=np.r_[traj.width, np.full(n, w0)])
+
+
 def cam_to_tcp(traj: DenseTrajectory, T_cam_tcp: FloatArray) -> DenseTrajectory:
     """Reinterpret a trajectory whose positions are the camera's as one of the TCP."""
     p = traj.p_tcp + np.einsum("nij,j->ni", traj.R, T_cam_tcp[:3, 3])

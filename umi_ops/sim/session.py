@@ -39,12 +39,22 @@ from umi_ops.camera.fisheye import UMI_HERO9_2_7K, FisheyeIntrinsics
 from umi_ops.config import UmiHardware
 from umi_ops.sim.gripper import GripperModel
 from umi_ops.sim.imu import ImuNoise, simulate_imu
-from umi_ops.sim.motion import DenseTrajectory, Keyframe, cam_to_tcp, keyframe_motion, spline_motion
+from umi_ops.sim.motion import (
+    DenseTrajectory,
+    Keyframe,
+    append_excursion,
+    cam_to_tcp,
+    keyframe_motion,
+    spline_motion,
+)
 from umi_ops.sim.tasks import DemoPlan, get_task
 from umi_ops.sim.tasks.base import Task
 
 ROLES = ("mapping", "gripper_calibration", "demo")
 _ROLE_CODE = {"mapping": 1, "gripper_calibration": 2, "demo": 3}
+# Where a reach-out demo goes (world, m): the far corner of the table, about 1 m from a robot
+# standing at the demonstrator's side.
+REACH_OUT_TARGET = np.array([0.42, 0.40, 0.32])
 
 
 class SynthError(RuntimeError):
@@ -76,6 +86,8 @@ class SynthConfig:
     unusable_s: float = 0.0
     unusable_kind: str = "blank"  # "blank" (a blank surface fills the view) or "blur" (extreme motion blur)
     unusable_demos: tuple[int, ...] | None = None
+    # Demos that end with a reach to REACH_OUT_TARGET (far end of the table, out of a robot's reach).
+    reach_out_demos: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.demos < 0:
@@ -102,6 +114,10 @@ class SynthConfig:
             counts = " or ".join(str(c) for c in task.gripper_counts)
             raise SynthError(f"task {self.task!r} needs {counts} gripper(s), got --grippers {self.grippers}")
         self._check_unusable()
+        bad = [d for d in self.reach_out_demos if not 0 <= d < self.demos]
+        if bad:
+            raise SynthError(f"--reach-out-demos must be in [0, {self.demos}) (there are {self.demos} demos), got {bad}")
+        object.__setattr__(self, "reach_out_demos", tuple(sorted({int(d) for d in self.reach_out_demos})))
 
     def _check_unusable(self) -> None:
         from umi_ops.sim.unusable import UNUSABLE_KINDS
@@ -171,7 +187,12 @@ def _rng(cfg: SynthConfig, *key: int) -> np.random.Generator:
 def plan_for(cfg: SynthConfig, task: Task, role: str, index: int, camera: int, T_cam_tcp: np.ndarray) -> DemoPlan:
     """The deterministic plan of a recording (the same for both cameras of a bimanual demo)."""
     if role == "demo":
-        return task.plan_demo(_rng(cfg, 3, index), index, cfg.grippers, T_cam_tcp)
+        plan = task.plan_demo(_rng(cfg, 3, index), index, cfg.grippers, T_cam_tcp)
+        if index in cfg.reach_out_demos:
+            plan.trajectories = [append_excursion(tr, REACH_OUT_TARGET + [0.1 * k, 0, 0])
+                                 for k, tr in enumerate(plan.trajectories)]
+            plan.info["reach_out_target"] = REACH_OUT_TARGET.tolist()
+        return plan
     rng = _rng(cfg, _ROLE_CODE[role], camera)
     traj = _mapping_motion(cfg, rng, T_cam_tcp) if role == "mapping" else _calibration_motion(cfg, rng)
     trajs: list[DenseTrajectory] = [traj]
