@@ -23,6 +23,7 @@ the ``feasible_<robot>`` columns are added by the kinematic filter).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -166,7 +167,7 @@ def _demo_episodes(scene: str, base_id: str, tracks: list[_Track], cfg: EpisodeC
     episodes: list[dict[str, Any]] = []
     steps: list[dict[str, Any]] = []
     pieces = _pieces(ok)
-    for m, ((_, b0), (a1, _)) in enumerate(zip(pieces[:-1], pieces[1:], strict=True)):
+    for m, ((_, b0), (a1, _)) in enumerate(itertools.pairwise(pieces)):
         episodes.append(_gap(scene, f"{base_id}-lost{m}", tracks, int(grid[b0 - 1]), int(grid[a1]),
                              rows[:, b0 - 1], rows[:, a1]))
     for n, (a, b) in enumerate(pieces):
