@@ -142,13 +142,17 @@ class FeasibilityConfig:
         if unknown:
             raise ValueError(f"FeasibilityConfig: unknown keys {sorted(unknown)}; expected some of {sorted(known)}")
         if isinstance(d.get("table"), dict):
-            d["table"] = TableBox(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["table"].items()})
+            d["table"] = TableBox(**_tuples(d["table"]))
         if isinstance(d.get("mount"), dict):
             d["mount"] = ToolMount.from_dict(d["mount"])
         if isinstance(d.get("gripper"), dict):
-            d["gripper"] = UmiGripperModel(**{k: tuple(v) if isinstance(v, list) else v
-                                              for k, v in d["gripper"].items()})
+            d["gripper"] = UmiGripperModel(**_tuples(d["gripper"]))
         return cls(**d)
+
+
+def _tuples(d: dict[str, Any]) -> dict[str, Any]:
+    """YAML lists -> tuples (the frozen dataclasses hold tuples so that they hash)."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
 
 @dataclass

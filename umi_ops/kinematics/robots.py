@@ -27,6 +27,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from functools import cache
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -63,8 +64,16 @@ class ToolMount:
         return se3.make_T(R, np.asarray(self.translation, dtype=np.float64))
 
     @classmethod
-    def from_dict(cls, d: dict[str, object]) -> ToolMount:
-        return cls(**{k: tuple(v) for k, v in d.items()})  # type: ignore[call-overload]
+    def from_dict(cls, d: dict[str, Any]) -> ToolMount:
+        """From ``{translation: [x, y, z], quat_wxyz: [w, x, y, z]}`` (either key optional)."""
+        unknown = set(d) - {"translation", "quat_wxyz"}
+        if unknown:
+            raise ValueError(f"ToolMount: unknown keys {sorted(unknown)}; expected translation, quat_wxyz")
+        t = tuple(float(v) for v in d.get("translation", (0.0, 0.0, 0.235)))
+        q = tuple(float(v) for v in d.get("quat_wxyz", (1.0, 0.0, 0.0, 0.0)))
+        if len(t) != 3 or len(q) != 4:
+            raise ValueError(f"ToolMount needs 3 translation and 4 quaternion values, got {d}")
+        return cls(translation=(t[0], t[1], t[2]), quat_wxyz=(q[0], q[1], q[2], q[3]))
 
 
 def _quat_z(angle: float) -> tuple[float, float, float, float]:
