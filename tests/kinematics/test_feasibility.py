@@ -164,3 +164,15 @@ def test_default_placement_on_default_demos() -> None:
                 assert res.step is not None and res.step > 0, f"demo {i}: {res.reason}"
                 assert res.reason is not None and res.reason.startswith(f"{robot}: step {res.step}")
                 assert np.all(np.isfinite(res.q[: res.step]))
+
+
+def test_package_reexports_and_placement_helpers() -> None:
+    import umi_ops.kinematics as kin
+
+    assert kin.ROBOTS == ROBOT_NAMES and kin.check_trajectory is check_trajectory
+    assert kin.default_placement("ur5e") == DEFAULT_PLACEMENT and kin.robot_spec("franka").n_joints == 7
+    p = kin.RobotPlacement.from_xyz_yaw([0.1, -0.5, 0.02], 90.0)
+    (x, y, z), yaw_deg = p.xyz_yaw()
+    assert (x, y, z) == (0.1, -0.5, 0.02) and math.isclose(yaw_deg, 90.0)
+    assert p == RobotPlacement.from_dict({"x": 0.1, "y": -0.5, "z": 0.02, "yaw_deg": 90.0})
+    assert issubclass(kin.FeasibilityResult, object) and kin.FeasibilityConfig().speed == 1.0

@@ -16,6 +16,7 @@ wins, otherwise the branch that got furthest is reported.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from typing import Any
@@ -69,6 +70,17 @@ class RobotPlacement:
         spec = robot if isinstance(robot, RobotSpec) else robot_spec(robot)
         c, s = math.cos(self.yaw - spec.forward_yaw), math.sin(self.yaw - spec.forward_yaw)
         return se3.make_T(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.array([self.x, self.y, self.z]))
+
+    @classmethod
+    def from_xyz_yaw(cls, xyz: Sequence[float], yaw_deg: float) -> RobotPlacement:
+        """From a base position ``(x, y, z)`` (m, world) and a heading ``yaw_deg`` (degrees)."""
+        if len(xyz) != 3:
+            raise ValueError(f"RobotPlacement.from_xyz_yaw: xyz must have 3 values, got {len(xyz)}")
+        return cls(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2]), yaw=math.radians(float(yaw_deg)))
+
+    def xyz_yaw(self) -> tuple[tuple[float, float, float], float]:
+        """``((x, y, z) m, yaw degrees)``, the inverse of :meth:`from_xyz_yaw`."""
+        return (self.x, self.y, self.z), math.degrees(self.yaw)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RobotPlacement:
