@@ -176,3 +176,19 @@ def test_package_reexports_and_placement_helpers() -> None:
     assert (x, y, z) == (0.1, -0.5, 0.02) and math.isclose(yaw_deg, 90.0)
     assert p == RobotPlacement.from_dict({"x": 0.1, "y": -0.5, "z": 0.02, "yaw_deg": 90.0})
     assert issubclass(kin.FeasibilityResult, object) and kin.FeasibilityConfig().speed == 1.0
+
+
+def test_bimanual_default_placements_mirror_in_x() -> None:
+    from umi_ops.kinematics import default_placement
+
+    assert default_placement("franka") == default_placement("franka", arm=0, n_arms=1) == DEFAULT_PLACEMENT
+    left, right = default_placement("ur5e", arm=0, n_arms=2), default_placement("ur5e", arm=1, n_arms=2)
+    assert right == DEFAULT_PLACEMENT
+    (x, y, z), yaw = left.xyz_yaw()
+    assert math.isclose(x, -right.x) and y == right.y and z == right.z
+    assert math.isclose(yaw, 180.0 - math.degrees(right.yaw))
+    mirror = np.diag([-1.0, 1.0, 1.0, 1.0])  # world x -> -x
+    T_l, T_r = left.T_world_base("ur5e"), right.T_world_base("ur5e")
+    assert np.allclose(mirror @ T_r[:, 3], T_l[:, 3]) and np.allclose((mirror @ T_r)[:3, 2], T_l[:3, 2])
+    with pytest.raises(ValueError, match="arm must be"):
+        default_placement("ur5e", arm=2, n_arms=2)

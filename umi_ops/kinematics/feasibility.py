@@ -97,9 +97,21 @@ class RobotPlacement:
 DEFAULT_PLACEMENT = RobotPlacement()
 
 
-def default_placement(robot: str) -> RobotPlacement:
-    """The default base placement of ``robot`` in a scene (the same for both arms, see :class:`RobotPlacement`)."""
+def default_placement(robot: str, arm: int = 0, n_arms: int = 1) -> RobotPlacement:
+    """The default base placement of ``robot`` for arm ``arm`` of ``n_arms`` (see :class:`RobotPlacement`).
+
+    One arm: :data:`DEFAULT_PLACEMENT`, at the demonstrator's right. Two arms (bimanual sessions, gripper 0
+    = the demonstrator's left hand, world -x): arm 1 stands at :data:`DEFAULT_PLACEMENT` and arm 0 at its
+    mirror image in the world x = 0 plane (x -> -x, yaw -> pi - yaw).
+    """
     robot_spec(robot)  # validates the name
+    if n_arms not in (1, 2):
+        raise ValueError(f"default_placement: n_arms must be 1 or 2, got {n_arms}")
+    if not 0 <= arm < n_arms:
+        raise ValueError(f"default_placement: arm must be in [0, {n_arms - 1}] for n_arms={n_arms}, got {arm}")
+    if n_arms == 2 and arm == 0:
+        p = DEFAULT_PLACEMENT
+        return RobotPlacement(x=-p.x, y=p.y, z=p.z, yaw=math.pi - p.yaw)
     return DEFAULT_PLACEMENT
 
 
