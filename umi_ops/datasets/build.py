@@ -64,7 +64,8 @@ class _Plan:
     rows: list[tuple[int, int]]  # per episode, its rows in the sorted step columns
     n_robots: int
     fps: int
-    cols: dict[str, NDArray[Any]]  # sorted by episode_id, step_idx, robot_idx
+    cols: dict[str, NDArray[Any]]  # sorted by episode_id, step_idx, robot_idx; video_id as codes
+    video_names: list[str]  # video_id code -> video_id
     video_paths: dict[str, Path]
 
 
@@ -99,12 +100,20 @@ def _plan(episodes: pa.Table, steps: pa.Table, videos: pa.Table, cfg: DatasetCon
 
     wanted = steps.filter(pc.is_in(steps.column("episode_id"), value_set=pa.array(ids, pa.string())))
     wanted = wanted.sort_by([("episode_id", "ascending"), ("step_idx", "ascending"), ("robot_idx", "ascending")])
-    cols: dict[str, NDArray[Any]] = {c: wanted.column(c).to_numpy(zero_copy_only=False) for c in _STEP_COLUMNS}
+    cols: dict[str, NDArray[Any]] = {}
+    names: dict[str, list[str]] = {}
+    for c in _STEP_COLUMNS:
+        if c in ("episode_id", "video_id"):  # integer codes: no Python string per step
+            enc = wanted.column(c).combine_chunks().dictionary_encode()
+            cols[c] = np.asarray(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int64)
+            names[c] = [str(x) for x in enc.dictionary.to_pylist()]
+        else:
+            cols[c] = wanted.column(c).to_numpy(zero_copy_only=False)
     sid = cols["episode_id"]
     cuts = np.flatnonzero(sid[1:] != sid[:-1]) + 1 if len(sid) else np.zeros(0, np.int64)
     starts = np.r_[0, cuts] if len(sid) else np.zeros(0, np.int64)
     stops = np.r_[cuts, len(sid)] if len(sid) else np.zeros(0, np.int64)
-    span = {str(sid[a]): (int(a), int(b)) for a, b in zip(starts, stops, strict=True)}
+    span = {names["episode_id"][sid[a]]: (int(a), int(b)) for a, b in zip(starts, stops, strict=True)}
     n_steps_col = episodes.column("n_steps").to_pylist() if "n_steps" in episodes.column_names else [None] * len(ids)
     rows: list[tuple[int, int]] = []
     dts: list[NDArray[np.int64]] = []
@@ -130,7 +139,8 @@ def _plan(episodes: pa.Table, steps: pa.Table, videos: pa.Table, cfg: DatasetCon
     table = {str(v): p for v, p in zip(videos.column("video_id").to_pylist(), videos.column("path").to_pylist(),
                                        strict=True)}
     video_paths: dict[str, Path] = {}
-    for vid in np.unique(cols["video_id"]).tolist():
+    video_names = names["video_id"]
+    for vid in (video_names[k] for k in np.unique(cols["video_id"]).tolist()):
         if vid not in table:
             raise VideoReadError(f"video {vid!r} (used by the steps) is not in the videos table")
         if table[vid] is None:
@@ -139,7 +149,7 @@ def _plan(episodes: pa.Table, steps: pa.Table, videos: pa.Table, cfg: DatasetCon
         if not p.is_file():
             raise VideoReadError(f"{p}: video file of {vid!r} not found")
         video_paths[vid] = p
-    return _Plan(ids, scenes, rows, n_robots, fps, cols, video_paths)
+    return _Plan(ids, scenes, rows, n_robots, fps, cols, video_names, video_paths)
 
 
 def _fps(dt_ns: NDArray[np.int64], fixed: int | None) -> int:
@@ -279,7 +289,7 @@ def _write(plan: _Plan, root: Path, cfg: DatasetConfig, progress: Progress | Non
                 ist = ImageStats()
                 for k0 in range(0, n, cfg.write_batch):
                     k1 = min(n, k0 + cfg.write_batch)
-                    batch = np.stack([prep(pool.get(str(vids[k]), int(frames_idx[k]))) for k in range(k0, k1)])
+                    batch = np.stack([prep(pool.get(plan.video_names[vids[k]], int(frames_idx[k]))) for k in range(k0, k1)])
                     if zw is not None:
                         zw.write_images(i, k0, batch)
                     if lw is not None:

@@ -68,9 +68,15 @@ def polygon_mask(polygon: Polygon | Sequence[Sequence[float]], height: int, widt
 
 def mirror_masks(height: int, width: int, polygons: Sequence[Polygon | Sequence[Sequence[float]]] | None = None
                  ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """(left, right) mirror masks (H, W) for an output image; ``polygons`` default to UMI's HERO9 ones."""
+    """(left, right) mirror masks (H, W) for an output image; ``polygons`` default to UMI's HERO9 ones.
+
+    When the right polygon is the reflection of the left one (x negated), the right mask is the
+    left mask flipped left-right, so the two match pixel for pixel."""
     left, right = canonical_mirror_polygons() if polygons is None else polygons
-    ml, mr = polygon_mask(left, height, width), polygon_mask(right, height, width)
+    lp, rp = np.asarray(left, dtype=np.float64), np.asarray(right, dtype=np.float64)
+    ml = polygon_mask(lp, height, width)
+    symmetric = lp.shape == rp.shape and np.allclose(rp, lp * np.array([-1.0, 1.0]))
+    mr = ml[:, ::-1].copy() if symmetric else polygon_mask(rp, height, width)
     if not ml.any() or not mr.any():
         raise ValueError(f"a mirror polygon covers no pixel of a {width}x{height} image")
     if (ml & mr).any():
@@ -93,6 +99,10 @@ def mirror_swap(img: Image, left: NDArray[np.bool_], right: NDArray[np.bool_]) -
     if left.shape != img.shape[:2] or right.shape != img.shape[:2]:
         raise ValueError(f"mirror masks {left.shape}, {right.shape} do not match the image {img.shape[:2]}")
     out = img.copy()
+    if np.array_equal(right, left[:, ::-1]):
+        both = left | right
+        out[both] = img[:, ::-1][both]
+        return out
     for dst, src in ((left, right), (right, left)):
         dy, dx = _bbox(dst)
         sy, sx = _bbox(src)

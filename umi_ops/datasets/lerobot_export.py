@@ -351,7 +351,7 @@ class LeRobotWriter:
 
 def _copy_stats(s: RunningStats | ImageStats) -> RunningStats | ImageStats:
     if isinstance(s, ImageStats):
-        ci = ImageStats(s.pixels.shape[0])
+        ci = ImageStats(s.hist.shape[0])
         ci.merge(s)
         return ci
     cr = RunningStats(s.shape)

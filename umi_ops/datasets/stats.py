@@ -1,15 +1,17 @@
 """Streaming normalization statistics: min, max, mean, std, count per component.
 
-Batches are folded in with the parallel form of Welford's update (Chan et al.), so a
-dataset's statistics come out of one pass over its episodes without holding them. Images
-are summarised per channel over all pixels, in [0, 1], and reported with LeRobot's image
-stat shape (3, 1, 1); ``count`` is the number of samples (frames), as LeRobot counts them.
+Vectors: batches are folded in with the parallel form of Welford's update (Chan et al.), so
+a dataset's statistics come out of one pass over its episodes without holding them. Images:
+per channel over all pixels, in [0, 1], from exact 256-bin histograms, reported with
+LeRobot's image stat shape (3, 1, 1); ``count`` is the number of samples (frames), as
+LeRobot counts them.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -65,30 +67,43 @@ class RunningStats:
 
 
 class ImageStats:
-    """Per-channel statistics of (N, H, W, C) uint8 frames, scaled to [0, 1]."""
+    """Per-channel statistics of (..., H, W, C) uint8 frames, scaled to [0, 1].
+
+    Kept as exact per-channel histograms of the 256 pixel values (OpenCV's ``calcHist``), from
+    which min, max, mean and std follow without rounding error."""
 
     def __init__(self, channels: int = 3) -> None:
-        self.pixels = RunningStats((channels,))
+        self.hist = np.zeros((channels, 256), np.int64)
         self.frames = 0
 
     def update(self, frames: NDArray[np.uint8]) -> None:
-        f = np.asarray(frames)
+        f = np.ascontiguousarray(frames, dtype=np.uint8)
         if not f.size:
             return
-        c = f.shape[-1]
-        flat = f.reshape(-1, c)
-        n = len(flat)
-        s = flat.sum(axis=0, dtype=np.uint64).astype(np.float64)  # exact integer sums
-        sq = (flat.astype(np.uint32) ** 2).sum(axis=0, dtype=np.uint64).astype(np.float64)
-        mean = s / n
-        m2 = np.maximum(sq - s * mean, 0.0)
-        self.pixels._fold(n, mean / 255.0, m2 / 255.0**2, flat.min(axis=0) / 255.0, flat.max(axis=0) / 255.0)
+        _, w, c = f.shape[-3:]
+        if c != self.hist.shape[0]:
+            raise ValueError(f"expected {self.hist.shape[0]} channels, got frames of shape {f.shape}")
+        flat = f.reshape(-1, w, c)  # one tall image: calcHist's float32 counts stay exact below 2**24 per bin
+        for k in range(0, flat.shape[0], max(1, (1 << 23) // w)):
+            part = flat[k:k + max(1, (1 << 23) // w)]
+            for ch in range(c):
+                self.hist[ch] += cv2.calcHist([part], [ch], None, [256], [0, 256]).reshape(-1).astype(np.int64)
         self.frames += int(np.prod(f.shape[:-3])) if f.ndim >= 4 else 1
 
     def merge(self, other: ImageStats) -> None:
-        self.pixels.merge(other.pixels)
+        self.hist += other.hist
         self.frames += other.frames
 
     def to_dict(self) -> dict[str, list[Any]]:
-        d = self.pixels.to_dict(count=self.frames)
-        return {k: v if k == "count" else [[[x]] for x in v] for k, v in d.items()}  # (C,) -> (C, 1, 1)
+        """LeRobot's image layout: ``min, max, mean, std`` of shape (C, 1, 1) in [0, 1], ``count`` = [frames]."""
+        n = self.hist.sum(axis=1)
+        if not n.all():
+            raise ValueError("no samples")
+        v = np.arange(256) / 255.0
+        mean = self.hist @ v / n
+        var = (self.hist * (v[None, :] - mean[:, None]) ** 2).sum(axis=1) / n
+        nz = self.hist > 0
+        lo = np.array([v[np.flatnonzero(r)[0]] for r in nz])
+        hi = np.array([v[np.flatnonzero(r)[-1]] for r in nz])
+        return {k: [[[float(x)]] for x in a] for k, a in
+                (("min", lo), ("max", hi), ("mean", mean), ("std", np.sqrt(var)))} | {"count": [self.frames]}
