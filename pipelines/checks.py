@@ -3,6 +3,7 @@
 import pyarrow as pa
 from dagster import AssetCheckResult, AssetCheckSeverity, AssetIn, asset_check
 
+from pipelines.assets.episodes import filtered_episodes
 from pipelines.assets.ingest import raw_videos, video_timestamps
 from pipelines.assets.slam import localized_trajectories, scene_map
 
@@ -83,5 +84,19 @@ def frames_kept(localized_trajectories: dict[str, pa.Table]) -> AssetCheckResult
                                       if worst else ""})
 
 
+@asset_check(asset=filtered_episodes, additional_ins={"video_timestamps": AssetIn(key=video_timestamps.key)},
+             description="Every demo video appears in an episode row (valid, or with "
+             "its reject reason); every rejected row states a reason.")
+def demos_accounted_for(video_timestamps: dict[str, pa.Table], filtered_episodes: dict[str, pa.Table]) -> AssetCheckResult:
+    demos = {r["video_id"] for r in video_timestamps["videos"].to_pylist() if r["role"] == "demo"}
+    eps = filtered_episodes["episodes"].to_pylist()
+    seen = {v for e in eps for v in e["video_ids"].split(",")}
+    silent = [e["episode_id"] for e in eps if not e["valid"] and not e["reject_reason"]]
+    missing = sorted(demos - seen)
+    return AssetCheckResult(passed=not missing and not silent, severity=AssetCheckSeverity.ERROR, metadata={
+        "demos": len(demos), "valid_episodes": sum(e["valid"] for e in eps),
+        "missing_demos": ", ".join(missing), "rejected_without_reason": ", ".join(silent)})
+
+
 CHECKS = [raw_videos_readable, videos_accounted_for, scene_is_usable, map_reprojection_error, map_gravity_angle,
-          frames_kept]
+          frames_kept, demos_accounted_for]

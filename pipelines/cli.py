@@ -58,6 +58,39 @@ def run(
     raise typer.Exit(1 if failed else 0)
 
 
+@app.command("dataset")
+def dataset(
+    name: Annotated[str, typer.Option(help="Dataset folder under $UMI_DATA/artifacts/training_dataset/.")] = "default",
+    scene: Annotated[list[str] | None, typer.Option("--scene", help="A scene to include (repeat; default all).")] = None,
+    where: Annotated[str, typer.Option(help="SQL condition on the episodes view, e.g. 'feasible_ur5e'.")] = "",
+    image_size: Annotated[int, typer.Option(help="Square image size for the policy.")] = 224,
+    mirror_swap: Annotated[bool, typer.Option("--mirror-swap/--no-mirror-swap",
+                                              help="UMI's digital mirror reflection.")] = False,
+    root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+) -> None:
+    """Build the training dataset (UMI zarr replay buffer + LeRobot v3) from the catalog's valid episodes."""
+    import json
+    import os
+
+    r = data_root(root)
+    os.environ["UMI_DATA"] = str(r.resolve())
+    if not (r / "catalog.duckdb").exists():
+        typer.echo(f"error: {r / 'catalog.duckdb'} does not exist; run `umi run SCENE` first", err=True)
+        raise typer.Exit(2)
+    from pipelines.run import instance_for, materialize_dataset
+
+    cfg = {"name": name, "scenes": list(scene or []), "where": where, "image_size": image_size,
+           "mirror_swap": mirror_swap}
+    res = materialize_dataset(instance_for(r), cfg)
+    if not res.success:
+        typer.echo(f"dataset FAILED: {'; '.join(res.failed_steps)} (run {res.run_id})", err=True)
+        raise typer.Exit(1)
+    out = r / "artifacts" / "training_dataset" / name
+    info = json.loads((out / "dataset_info.json").read_text()) if (out / "dataset_info.json").exists() else {}
+    typer.echo(f"dataset {name}: {info.get('n_episodes', '?')} episodes, {info.get('n_frames', '?')} frames "
+               f"-> {out} (run {res.run_id})")
+
+
 def main() -> None:
     app()
 

@@ -4,9 +4,13 @@ from dagster import AssetSelection, define_asset_job
 
 scene_job = define_asset_job(
     "scene_job",
-    selection=AssetSelection.groups("ingest", "markers", "slam"),
+    selection=AssetSelection.groups("ingest", "markers", "slam", "episodes"),
     description="Materialize every per-scene asset of one scene.",
 )
 catalog_job = define_asset_job(
     "catalog_job", selection=AssetSelection.groups("catalog"), description="Rebuild $UMI_DATA/catalog.duckdb."
+)
+dataset_job = define_asset_job(
+    "dataset_job", selection=AssetSelection.groups("dataset"),
+    description="Build the training dataset (zarr + LeRobot) from the catalog's selected episodes.",
 )

@@ -51,3 +51,16 @@ def materialize_scene(scene: str, instance: DagsterInstance) -> SceneRun:
         run.success = cat.success
         run.failed_steps += [e.step_key or "?" for e in cat.all_events if e.is_step_failure]
     return run
+
+
+def materialize_dataset(instance: DagsterInstance, config: dict[str, object]) -> SceneRun:
+    """Run ``dataset_job`` (the ``training_dataset`` asset) with ``config`` (its DatasetConfig fields)."""
+    from pipelines.definitions import defs
+
+    result = defs.resolve_job_def("dataset_job").execute_in_process(
+        instance=instance, raise_on_error=False, run_config={"ops": {"training_dataset": {"config": config}}}
+    )
+    failed = [e.step_key or "?" for e in result.all_events if e.is_step_failure]
+    errors = [str(e.event_specific_data.error.message) for e in result.all_events  # type: ignore[union-attr]
+              if e.is_step_failure and e.event_specific_data is not None]
+    return SceneRun("training_dataset", result.success, result.run_id, failed + errors)

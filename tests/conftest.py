@@ -63,3 +63,14 @@ def slam_session(tmp_path_factory: pytest.TempPathFactory):
 
     root = tmp_path_factory.mktemp("umi_data_slam")
     return synthesize(tiny_config(root, scene="slam", width=320, height=240, mapping_s=6.0, workers=2))
+
+
+@pytest.fixture(scope="session")
+def fault_session(tmp_path_factory: pytest.TempPathFactory):
+    """A 1-gripper session at 320x240 with planted faults: demo 0 is normal, demo 1 ends with a reach
+    past any robot's workspace, demo 2 has a 2.5 s unusable (blank) stretch in the middle."""
+    from umi_ops.sim.session import synthesize
+
+    root = tmp_path_factory.mktemp("umi_data_faults")
+    return synthesize(tiny_config(root, scene="faults", width=320, height=240, mapping_s=6.0, workers=2, demos=3,
+                                  reach_out_demos=(1,), unusable_s=2.5, unusable_demos=(2,)))

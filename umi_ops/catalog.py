@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import duckdb
+import pyarrow as pa
 
 # view name -> (asset, table file inside the asset's scene folder, or None for <scene>.parquet)
 VIEWS: dict[str, tuple[str, str | None]] = {
@@ -32,6 +33,9 @@ VIEWS: dict[str, tuple[str, str | None]] = {
     "map_keyframes": ("scene_map", "keyframes"),
     "trajectories": ("localized_trajectories", "trajectories"),
     "localization": ("localized_trajectories", "localization"),
+    "episodes": ("filtered_episodes", "episodes"),
+    "steps": ("filtered_episodes", "steps"),
+    "feasibility": ("filtered_episodes", "feasibility"),
 }
 
 
@@ -102,3 +106,47 @@ def format_table(cols: Sequence[str], rows: Sequence[Sequence[object]], max_rows
         out.append(f"... {len(rows) - max_rows} more rows")
     out.append(f"({len(rows)} row{'s' if len(rows) != 1 else ''})")
     return "\n".join(out)
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Episodes picked from the catalog, their steps, and the videos their steps reference."""
+
+    sql: str
+    episodes: pa.Table
+    steps: pa.Table
+    videos: pa.Table
+
+
+def select_episodes(root: Path, scenes: Sequence[str] = (), where: str = "") -> Selection:
+    """The valid episodes of ``scenes`` (all when empty) that satisfy the SQL condition ``where``
+    (over the ``episodes`` view, e.g. ``feasible_ur5e AND duration_s > 3``), in scene/episode order."""
+    conds = ["valid"]
+    if scenes:
+        conds.append("scene IN (" + ", ".join("'" + s.replace("'", "''") + "'" for s in scenes) + ")")
+    if where.strip():
+        conds.append(f"({where})")
+    sql = f"SELECT * FROM episodes WHERE {' AND '.join(conds)} ORDER BY scene, start_t_ns, episode_id"
+    path = Path(root) / "catalog.duckdb"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no catalog yet; run `umi run SCENE` first")
+    con = duckdb.connect(str(path), read_only=True)
+    try:
+        try:
+            eps = con.sql(sql).to_arrow_table()
+        except duckdb.Error as e:
+            raise ValueError(f"episode selection failed: {e} (query: {sql})") from None
+        con.register("selected", eps.select(["episode_id"]))
+        steps = con.sql("SELECT s.* FROM steps s JOIN selected USING (episode_id) "
+                        "ORDER BY s.episode_id, s.step_idx, s.robot_idx").to_arrow_table()
+        con.register("used", steps.select(["video_id"]))
+        videos = con.sql("SELECT * FROM videos WHERE video_id IN (SELECT DISTINCT video_id FROM used) "
+                         "ORDER BY video_id").to_arrow_table()
+    finally:
+        con.close()
+    # Keep the episodes' order for the steps too.
+    order = {e: k for k, e in enumerate(eps.column("episode_id").to_pylist())}
+    rank = pa.array([order[e] for e in steps.column("episode_id").to_pylist()], pa.int64())
+    steps = steps.append_column("_rank", rank).sort_by([("_rank", "ascending"), ("step_idx", "ascending"),
+                                                        ("robot_idx", "ascending")]).drop(["_rank"])
+    return Selection(sql=sql, episodes=eps, steps=steps, videos=videos)

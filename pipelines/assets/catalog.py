@@ -2,13 +2,14 @@
 
 from dagster import AssetExecutionContext, MaterializeResult, MetadataValue, asset
 
+from pipelines.assets.episodes import filtered_episodes
 from pipelines.assets.ingest import video_timestamps
 from pipelines.assets.markers import gripper_calibration, tag_detections
 from pipelines.resources import UmiData
 from umi_ops.catalog import build_catalog
 
 
-@asset(group_name="catalog", deps=[video_timestamps, tag_detections, gripper_calibration])
+@asset(group_name="catalog", deps=[video_timestamps, tag_detections, gripper_calibration, filtered_episodes])
 def episode_catalog(context: AssetExecutionContext, umi: UmiData) -> MaterializeResult:
     """Rebuild ``$UMI_DATA/catalog.duckdb`` (views only; one writer at a time under a file lock)."""
     info = build_catalog(umi.path)

@@ -37,15 +37,21 @@ def slam_root(tmp_path: Path, slam_session, monkeypatch: pytest.MonkeyPatch) -> 
     return _root_with(slam_session, tmp_path, monkeypatch)
 
 
-def test_umi_run_scene_then_sql(slam_root: Path) -> None:
-    """The whole chain through Dagster on a small virtual session: ingest, markers, map, localization."""
-    data_root = slam_root
+@pytest.fixture()
+def fault_root(tmp_path: Path, fault_session, monkeypatch: pytest.MonkeyPatch) -> Path:
+    return _root_with(fault_session, tmp_path, monkeypatch)
+
+
+def test_umi_run_scene_then_sql(fault_root: Path) -> None:
+    """The whole chain through Dagster on a small virtual session with planted faults: ingest, markers,
+    map, localization, episodes with kinematic feasibility, the catalog, the training dataset."""
+    data_root = fault_root
     runner = CliRunner()
     r = runner.invoke(app, ["run", "first"])
     assert r.exit_code == 0, r.output
     assert "first: ok" in r.output
     _, rows = query(data_root, "SELECT role, count(*) FROM videos GROUP BY role ORDER BY role")
-    assert rows == [("demo", 1), ("gripper_calibration", 1), ("mapping", 1)]
+    assert rows == [("demo", 3), ("gripper_calibration", 1), ("mapping", 1)]
     _, n_imu = query(data_root, "SELECT count(*) FROM imu")
     assert n_imu[0][0] > 1000
     # The marker stage ran too: one calibration row per gripper (ok, or an error with its reason), a picture.
@@ -61,11 +67,67 @@ def test_umi_run_scene_then_sql(slam_root: Path) -> None:
     assert m[0][0] == "ok" and m[0][1] > 10 and m[0][2] >= 2
     _, st = query(data_root, "SELECT state, count(*) FROM trajectories GROUP BY state")
     counts = dict(st)  # type: ignore[arg-type]
-    assert set(counts) <= {"tracked", "inertial", "lost"} and counts.get("tracked", 0) > 100
-    _, loc = query(data_root, "SELECT kept_fraction, csv_path FROM localization")
-    assert loc[0][0] > 0.6 and Path(str(loc[0][1])).exists()
+    assert set(counts) <= {"tracked", "inertial", "lost"} and counts.get("tracked", 0) > 300
+    _, loc = query(data_root, "SELECT file_name, kept_fraction, csv_path FROM localization ORDER BY file_name")
+    assert [x[0] for x in loc] == ["GH010003.MP4", "GH010004.MP4", "GH010005.MP4"]
+    assert loc[0][1] > 0.95 and loc[1][1] > 0.95 and Path(str(loc[0][2])).exists()
     assert (data_root / "artifacts" / "pictures" / "first_map.png").stat().st_size > 10_000
     assert (data_root / "artifacts" / "pictures" / "first_slam_errors.png").exists()
+    _check_planted_faults(data_root)
+    # The training dataset: the valid episodes that the UR5e can follow, read back against the steps.
+    d = runner.invoke(app, ["dataset", "--where", "feasible_ur5e"])
+    assert d.exit_code == 0, d.output
+    _check_dataset(data_root)
+
+
+def _check_planted_faults(data_root: Path) -> None:
+    """Every demo is a valid episode or has a stated reason; the planted faults are rejected for theirs."""
+    _, eps = query(data_root, "SELECT video_ids, episode_id, valid, reject_reason, duration_s, feasible_ur5e, "
+                              "infeasible_reason_ur5e, feasible_franka, infeasible_reason_franka, start_t_ns "
+                              "FROM episodes ORDER BY video_ids, start_t_ns")
+    by: dict[str, list[tuple]] = {}
+    for e in eps:
+        by.setdefault(str(e[0]).split("/")[-1], []).append(e)
+    assert sorted(by) == ["GH010003", "GH010004", "GH010005"]
+    assert all(e[2] or e[3] for e in eps)  # valid, or a reason
+    # Demo 0: one valid episode over (nearly) the whole video.
+    (e0,) = by["GH010003"]
+    assert e0[2] and e0[4] > 8.0
+    # Demo 1 reaches 1 m away at its end: valid data, but no robot can follow it, for the reach.
+    (e1,) = by["GH010004"]
+    assert e1[2] and e1[5] is False and e1[7] is False
+    assert "reach" in str(e1[6]) and "reach" in str(e1[8])
+    # Demo 2 loses tracking for 2.5 s: two valid pieces, and the dropped stretch with its reason.
+    assert [e[2] for e in by["GH010005"]] == [True, False, True]
+    lost = by["GH010005"][1]
+    assert "tracking lost" in str(lost[3]) and 1.5 < lost[4] < 3.0
+    _, n = query(data_root, "SELECT count(*) FROM steps s JOIN episodes e USING (episode_id) WHERE NOT e.valid")
+    assert n == [(0,)]  # steps only for valid episodes
+    _, feas = query(data_root, "SELECT DISTINCT robot FROM feasibility ORDER BY robot")
+    assert feas == [("franka",), ("ur5e",)]
+    assert (data_root / "artifacts" / "pictures" / "first_episodes.png").stat().st_size > 10_000
+
+
+def _check_dataset(data_root: Path) -> None:
+    import numpy as np
+
+    from umi_ops.datasets import read_lerobot, read_replay_buffer
+
+    _, eps = query(data_root, "SELECT episode_id, n_steps FROM episodes WHERE valid AND feasible_ur5e "
+                              "ORDER BY scene, start_t_ns, episode_id")
+    assert eps and all("GH010004" not in str(e[0]) for e in eps)
+    _, steps = query(data_root, "SELECT s.tcp_x, s.tcp_y, s.tcp_z, s.gripper_width FROM steps s JOIN episodes e "
+                                "USING (episode_id) WHERE e.valid AND e.feasible_ur5e "
+                                "ORDER BY e.scene, e.start_t_ns, e.episode_id, s.step_idx")
+    out = data_root / "artifacts" / "training_dataset" / "default"
+    rb = read_replay_buffer(out / "replay_buffer.zarr")
+    assert list(np.asarray(rb["meta"]["episode_ends"])) == list(np.cumsum([e[1] for e in eps]))
+    want = np.array(steps, dtype=float)
+    assert np.allclose(np.asarray(rb["data"]["robot0_eef_pos"]), want[:, :3], atol=1e-6)
+    assert np.allclose(np.asarray(rb["data"]["robot0_gripper_width"])[:, 0], want[:, 3], atol=1e-6)
+    assert rb["data"]["camera0_rgb"].shape == (len(want), 224, 224, 3)
+    le = read_lerobot(out / "lerobot")
+    assert le.info["total_episodes"] == len(eps) and le.info["total_frames"] == len(want)
 
 
 def test_second_scene_is_incremental_and_reruns_are_identical(data_root: Path) -> None:
@@ -133,3 +195,22 @@ def test_umi_run_all_skips_scenes_still_being_copied(data_root: Path) -> None:
     r = CliRunner().invoke(app, ["run", "--all"])
     assert r.exit_code == 0, r.output
     assert "skip copying: still being copied" in r.output and "first: ok" in r.output
+
+
+def test_bimanual_demo_whose_pair_is_missing_is_rejected_with_the_file(
+        tmp_path: Path, tiny_bimanual, monkeypatch: pytest.MonkeyPatch) -> None:
+    import json
+
+    from pipelines.run import instance_for, materialize_scene
+
+    root = _root_with(tiny_bimanual, tmp_path, monkeypatch)
+    meta = json.loads((root / "sessions" / "first" / "ground_truth" / "session.json").read_text())
+    demos = sorted(v["file_name"] for v in meta["videos"] if v["role"] == "demo")
+    (root / "sessions" / "first" / "raw_videos" / demos[1]).unlink()  # camera 1's demo is missing
+    run = materialize_scene("first", instance_for(root))
+    assert run.success, run.failed_steps
+    _, eps = query(root, "SELECT video_ids, valid, reject_reason, n_steps FROM episodes")
+    assert len(eps) == 1
+    vids, valid, reason, n_steps = eps[0]
+    assert not valid and n_steps == 0 and demos[0] in str(reason)
+    assert "no overlapping video from the other camera" in str(reason)

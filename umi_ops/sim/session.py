@@ -52,9 +52,9 @@ from umi_ops.sim.tasks.base import Task
 
 ROLES = ("mapping", "gripper_calibration", "demo")
 _ROLE_CODE = {"mapping": 1, "gripper_calibration": 2, "demo": 3}
-# Where a reach-out demo goes (world, m): the far corner of the table, about 1 m from a robot
+# Where a reach-out demo goes (world, m): above the far edge of the table, over 1.2 m from a robot
 # standing at the demonstrator's side.
-REACH_OUT_TARGET = np.array([0.42, 0.40, 0.32])
+REACH_OUT_TARGET = np.array([0.0, 0.75, 0.40])
 
 
 class SynthError(RuntimeError):
