@@ -15,13 +15,13 @@ from pipelines.checks import CHECKS
 from pipelines.io import ParquetIOManager
 from pipelines.jobs import catalog_job, dataset_job, scene_job
 from pipelines.resources import UmiData
-from pipelines.sensors import catalog_after_scene_run, scene_folder_sensor
+from pipelines.sensors import catalog_after_scene_run, dataset_automation, scene_folder_sensor
 
 defs = Definitions(
     assets=[raw_videos, video_timestamps, tag_detections, gripper_calibration, camera_calibration, scene_map,
             localized_trajectories, filtered_episodes, episode_catalog, training_dataset],
     asset_checks=CHECKS,
     jobs=[scene_job, catalog_job, dataset_job],
-    sensors=[scene_folder_sensor, catalog_after_scene_run],
+    sensors=[scene_folder_sensor, catalog_after_scene_run, dataset_automation],
     resources={"umi": UmiData(), "parquet_io": ParquetIOManager()},
 )

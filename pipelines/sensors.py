@@ -9,6 +9,8 @@ import os
 import time
 
 from dagster import (
+    AssetSelection,
+    AutomationConditionSensorDefinition,
     DagsterRunStatus,
     DefaultSensorStatus,
     RunRequest,
@@ -64,3 +66,11 @@ def scene_folder_sensor(context: SensorEvaluationContext, umi: UmiData) -> Senso
 def catalog_after_scene_run(context) -> RunRequest:  # type: ignore[no-untyped-def]
     """After each successful scene run, rebuild the DuckDB catalog (runs one at a time)."""
     return RunRequest(run_key=f"catalog-after-{context.dagster_run.run_id}")
+
+
+# The training dataset declares AutomationCondition.eager(): when a scene run updates the catalog, this
+# sensor (on by default, unlike Dagster's implicit one) re-materializes the dataset from the catalog.
+dataset_automation = AutomationConditionSensorDefinition(
+    "dataset_automation", target=AssetSelection.groups("dataset"), default_status=DefaultSensorStatus.RUNNING,
+    minimum_interval_seconds=60,
+)

@@ -212,5 +212,6 @@ def test_bimanual_demo_whose_pair_is_missing_is_rejected_with_the_file(
     _, eps = query(root, "SELECT video_ids, valid, reject_reason, n_steps FROM episodes")
     assert len(eps) == 1
     vids, valid, reason, n_steps = eps[0]
+    assert vids == f"first/{demos[0].rsplit('.', 1)[0]}"
     assert not valid and n_steps == 0 and demos[0] in str(reason)
     assert "no overlapping video from the other camera" in str(reason)
