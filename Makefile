@@ -35,6 +35,8 @@ demo: setup
 	$(BIN)/umi run demo_cup
 	$(BIN)/umi sql "SELECT role, count(*) AS videos FROM videos WHERE scene = 'demo_cup' GROUP BY role ORDER BY role"
 	$(BIN)/umi sql "SELECT file_name, tracked, inertial, lost, round(kept_fraction, 4) AS kept FROM localization WHERE scene = 'demo_cup' ORDER BY file_name"
+	$(BIN)/umi sql "SELECT episode_id, valid, round(duration_s, 1) AS seconds, n_steps, feasible_ur5e, feasible_franka, left(coalesce(reject_reason, infeasible_reason_ur5e, infeasible_reason_franka, ''), 100) AS why FROM episodes WHERE scene = 'demo_cup' ORDER BY episode_id"
+	$(BIN)/umi dataset --scene demo_cup
 
 test: setup lint
 	$(BIN)/python -m pytest -q

@@ -59,6 +59,7 @@ def test_lost_stretches_trim_split_and_reject_short_pieces() -> None:
     assert "s/A" in eps[1]["reject_reason"] and abs(eps[1]["duration_s"] - 29 / FPS) < 1e-6
     assert "tracking lost for 80 frames (200-279)" in eps[3]["reject_reason"]
     assert "shorter than the minimum" in eps[4]["reject_reason"]
+    assert [e["reject_kind"] for e in eps] == [None, "dropped_stretch", None, "dropped_stretch", "too_short"]
     assert set(out["steps"].column("episode_id").to_pylist()) == {"s:A-0", "s:A-1"}
 
 
@@ -76,6 +77,7 @@ def test_bimanual_pair_is_synchronized_and_unpaired_demos_say_why() -> None:
         assert by[(k, 0)]["video_id"] == "s/L" and by[(k, 1)]["video_id"] == "s/R"
     rej = eps["s/X"]
     assert not rej["valid"] and "X.MP4: rejected" in rej["reject_reason"] and "overlaps" in rej["reject_reason"]
+    assert rej["reject_kind"] == "video_rejected"
 
 
 def test_a_demo_that_is_all_lost_is_rejected_with_the_reason() -> None:

@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 
 from umi_ops import se3
 
-__all__ = ["EPISODES_SCHEMA", "STEPS_SCHEMA", "EpisodeConfig", "cut_episodes"]
+__all__ = ["EPISODES_SCHEMA", "REJECT_KINDS", "STEPS_SCHEMA", "EpisodeConfig", "cut_episodes"]
 
 EPISODES_SCHEMA = pa.schema([
     pa.field("scene", pa.string(), nullable=False),
@@ -47,7 +47,12 @@ EPISODES_SCHEMA = pa.schema([
     pa.field("n_steps", pa.int32(), nullable=False),
     pa.field("valid", pa.bool_(), nullable=False),
     pa.field("reject_reason", pa.string()),
+    pa.field("reject_kind", pa.string()),  # REJECT_KINDS, null when valid
 ])
+
+# What a rejected row is about, for grouping in SQL (the reason says the details).
+REJECT_KINDS = ("video_rejected", "no_usable_frames", "no_overlap", "not_synchronized", "dropped_stretch",
+                "too_short")
 
 STEPS_SCHEMA = pa.schema([
     pa.field("episode_id", pa.string(), nullable=False),
@@ -150,11 +155,11 @@ def _demo_episodes(scene: str, base_id: str, tracks: list[_Track], cfg: EpisodeC
     vids = ",".join(tk.video_id for tk in tracks)
     if any(not len(u) for u in usable_t):
         none = [tk.video_id for tk, u in zip(tracks, usable_t, strict=True) if not len(u)]
-        return [_rejected(scene, f"{base_id}-0", tracks, f"no usable frame (tracked or inertial, with a known "
+        return [_rejected(scene, f"{base_id}-0", tracks, "no_usable_frames", f"no usable frame (tracked or inertial, with a known "
                           f"gripper width) in {', '.join(none)}")], []
     start, end = max(int(u[0]) for u in usable_t), min(int(u[-1]) for u in usable_t)
     if end <= start:
-        return [_rejected(scene, f"{base_id}-0", tracks, "the grippers' usable stretches do not overlap in time")], []
+        return [_rejected(scene, f"{base_id}-0", tracks, "no_overlap", "the grippers' usable stretches do not overlap in time")], []
     grid = np.arange(start, end + 1, step_ns, dtype=np.int64)
     tol = sync_tol if len(tracks) > 1 else max(gap_tol, step_ns // 2 + 1)
     rows = np.stack([_nearest_usable(tk, grid, tol) for tk in tracks])
@@ -177,7 +182,8 @@ def _demo_episodes(scene: str, base_id: str, tracks: list[_Track], cfg: EpisodeC
         row = {"scene": scene, "episode_id": eid, "n_grippers": len(tracks), "video_ids": vids, "start_t_ns": t0,
                "end_t_ns": t1, "duration_s": dur, "n_steps": b - a, "valid": dur >= cfg.min_duration_s,
                "reject_reason": None if dur >= cfg.min_duration_s else
-               f"{dur:.2f} s long, shorter than the minimum {cfg.min_duration_s} s"}
+               f"{dur:.2f} s long, shorter than the minimum {cfg.min_duration_s} s",
+               "reject_kind": None if dur >= cfg.min_duration_s else "too_short"}
         episodes.append(row)
         if not row["valid"]:
             continue
@@ -189,7 +195,7 @@ def _demo_episodes(scene: str, base_id: str, tracks: list[_Track], cfg: EpisodeC
                               "gripper_width": float(tk.width[i]), **{c: float(v[i]) for c, v in tk.tcp.items()}})
     episodes.sort(key=lambda e: (e["start_t_ns"], e["episode_id"]))
     if not episodes:
-        episodes.append(_rejected(scene, f"{base_id}-0", tracks, "no stretch where every gripper is usable "
+        episodes.append(_rejected(scene, f"{base_id}-0", tracks, "not_synchronized", "no stretch where every gripper is usable "
                                   f"(frames at most {cfg.max_sync_s * 1e3:.1f} ms apart)"))
     return episodes, steps
 
@@ -211,15 +217,16 @@ def _gap(scene: str, eid: str, tracks: list[_Track], t0: int, t1: int, lo_rows: 
     a, b = (min(x for x, _ in spans), max(y for _, y in spans)) if spans else (t0, t1)
     return {"scene": scene, "episode_id": eid, "n_grippers": len(tracks), "video_ids": ",".join(t.video_id for t in tracks),
             "start_t_ns": a, "end_t_ns": b, "duration_s": (b - a) * 1e-9, "n_steps": 0, "valid": False,
+            "reject_kind": "dropped_stretch",
             "reject_reason": f"dropped {(t1 - t0) * 1e-9:.2f} s between two episodes: "
                              + ("; ".join(parts) or "the grippers' frames are more than the sync tolerance apart")}
 
 
-def _rejected(scene: str, eid: str, tracks: list[_Track] | list[str], reason: str) -> dict[str, Any]:
+def _rejected(scene: str, eid: str, tracks: list[_Track] | list[str], kind: str, reason: str) -> dict[str, Any]:
     ids = [t if isinstance(t, str) else t.video_id for t in tracks]
     return {"scene": scene, "episode_id": eid, "n_grippers": len(ids), "video_ids": ",".join(ids),
             "start_t_ns": None, "end_t_ns": None, "duration_s": 0.0, "n_steps": 0, "valid": False,
-            "reject_reason": reason}
+            "reject_reason": reason, "reject_kind": kind}
 
 
 def cut_episodes(scene: str, videos: pa.Table, trajectories: pa.Table, widths: pa.Table,
@@ -240,7 +247,7 @@ def cut_episodes(scene: str, videos: pa.Table, trajectories: pa.Table, widths: p
         base = key.replace("/", ":")
         bad = [r for r in rows if r["status"] != "ok"]
         if bad:
-            episodes.append(_rejected(scene, f"{base}-0", [r["video_id"] for r in rows],
+            episodes.append(_rejected(scene, f"{base}-0", [r["video_id"] for r in rows], "video_rejected",
                                       "; ".join(f"{r['file_name']}: {r['status']}" + (f" ({r['error']})" if r["error"]
                                                                                       else "") for r in bad)))
             continue
