@@ -1,7 +1,8 @@
 """Speed of the kinematic feasibility check on the 8 default cup_arrangement demos (10 Hz ground truth).
 
 Prints, per robot: model build time (once per robot/placement, cached), seconds of checking per
-episode-second and per step, and how many demos are feasible at the default placement.
+episode-second and per step, and how many demos are feasible at the default placement, at speed
+1.0 and 0.5 (with the reasons of the failures).
 Run: ``python benchmarks/kinematics_speed.py``.
 """
 
@@ -12,7 +13,7 @@ import time
 import numpy as np
 
 from umi_ops.config import GripperGeometry
-from umi_ops.kinematics.feasibility import check_trajectory
+from umi_ops.kinematics.feasibility import FeasibilityConfig, check_trajectory
 from umi_ops.kinematics.robots import ROBOT_NAMES
 from umi_ops.sim.tasks import get_task
 
@@ -31,15 +32,20 @@ def main() -> None:
         t0 = time.perf_counter()
         check_trajectory(robot, demos[0][0][:1], demos[0][1][:1])  # builds and caches the model
         t_build = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        results = [check_trajectory(robot, T, t) for T, t in demos]
-        dt = time.perf_counter() - t0
-        n_ok = sum(r.feasible for r in results)
-        per_ep = [f"{r.attempts}" for r in results]
-        print(f"{robot:7s} model build {t_build:.2f} s | check {dt:.2f} s total, {dt / seconds * 1000:.1f} ms per "
-              f"episode-second, {dt / n_steps * 1000:.2f} ms per step (incl. retries on other IK branches) | "
-              f"feasible {n_ok}/{len(demos)} | branches tried per demo {','.join(per_ep)}")
-
+        for speed in (1.0, 0.5):
+            cfg = FeasibilityConfig(speed=speed)
+            t0 = time.perf_counter()
+            results = [check_trajectory(robot, T, t, config=cfg) for T, t in demos]
+            dt = time.perf_counter() - t0
+            n_ok = sum(r.feasible for r in results)
+            per_ep = [f"{r.attempts}" for r in results]
+            print(f"{robot:7s} speed {speed:g}x | model build {t_build:.2f} s | check {dt:.2f} s total, "
+                  f"{dt / seconds * 1000:.1f} ms per episode-second, {dt / n_steps * 1000:.2f} ms per step (incl. "
+                  f"retries on other IK branches) | feasible {n_ok}/{len(demos)} | branches tried per demo "
+                  f"{','.join(per_ep)}")
+            for i, r in enumerate(results):
+                if not r.feasible:
+                    print(f"    demo {i}: {r.reason}")
 
 if __name__ == "__main__":
     main()

@@ -101,8 +101,11 @@ def test_too_fast_fails_on_velocity(robot: str) -> None:
     assert check_trajectory(robot, T, t).feasible
     res = check_trajectory(robot, T, t, config=FeasibilityConfig(speed=10.0))
     assert not res.feasible
-    assert res.step == 1
+    # the speed-limited IK lags from step 1 on; the FR3 spreads the turn over joints 5 and 7 and stays
+    # within tolerance for one more step
+    assert res.step == 1 if robot == "ur5e" else res.step in (1, 2)
     assert res.reason is not None and "velocity" in res.reason and "10x" in res.reason
+    assert res.max_velocity_fraction <= 0.9 + 1e-6  # the IK itself never exceeds the allowed fraction
 
 
 @pytest.mark.parametrize("robot", ROBOTS)
@@ -147,23 +150,47 @@ def _demo(index: int) -> tuple[np.ndarray, np.ndarray, bool]:
     return traj.T_world_tcp(t), t, bool(plan.info["handle_started_away"])
 
 
-def test_default_placement_on_default_demos() -> None:
-    """Ground-truth cup demos at the default placement.
+# Ground truth at the default placement, speed 1.0 and 0.5 (demo index -> feasible); "half turn" demos
+# (handle_started_away) turn the gripper ~180 deg to put the handle to the left. Why the others fail:
+# - UR5e demos 2 and 6 (half turn): the forearm touches the gripper during the turn (self-collision);
+# - FR3 demos 2 and 6 (half turn): the place pose is out of the FR3's reach within its joint limits (no IK
+#   solution from any seed); FR3 demo 0 (half turn) at 1x: joint 1 runs into its limit during the turn;
+# - FR3 demo 5 (short way): the wrist must turn close to joint 7's +-173 deg limit on the way to the cup,
+#   too fast at 1x (velocity), against joint 6's limit at 0.5x.
+_EXPECTED = {
+    ("ur5e", 1.0): {0, 1, 3, 4, 5, 7}, ("ur5e", 0.5): {0, 1, 3, 4, 5, 7},
+    ("franka", 1.0): {1, 3, 4, 7}, ("franka", 0.5): {0, 1, 3, 4, 7},
+}
+_PHYSICAL = ("cannot follow within the joint velocity limits", "out of reach", "joint limit", "collision")
 
-    The UR5e replays every demo that takes the short way round (handle within a quarter turn); the
-    half-turn demos and the FR3 may fail, but only mid-demo (the start pose is always reachable) and
-    with a reason that names the robot.
+
+@pytest.mark.parametrize("speed", [1.0, 0.5])
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_default_placement_on_default_demos(robot: str, speed: float) -> None:
+    """Ground-truth cup demos at the default placement: which ones pass, and that failures are physical.
+
+    Every short-way demo passes on the UR5e; a failure is always mid-demo (the start pose is reachable)
+    with a physical reason (speed within the joint limits, reach, joint limit, collision) that names the
+    robot, and never a joint velocity spike (the IK is speed-limited: a spike would be a jump between
+    IK branches).
     """
+    cfg = FeasibilityConfig(speed=speed)
+    feasible = set()
     for i in range(8):
         T, t, away = _demo(i)
-        for robot in ROBOTS:
-            res = check_trajectory(robot, T, t)
-            if robot == "ur5e" and not away:
-                assert res.feasible, f"demo {i}: {res.reason}"
-            if not res.feasible:
-                assert res.step is not None and res.step > 0, f"demo {i}: {res.reason}"
-                assert res.reason is not None and res.reason.startswith(f"{robot}: step {res.step}")
-                assert np.all(np.isfinite(res.q[: res.step]))
+        res = check_trajectory(robot, T, t, config=cfg)
+        assert res.max_velocity_fraction <= cfg.velocity_fraction + 1e-6, f"demo {i}"
+        if res.feasible:
+            feasible.add(i)
+            continue
+        if robot == "ur5e":
+            assert away, f"demo {i} (short way): {res.reason}"
+        assert res.step is not None and res.step > 0, f"demo {i}: {res.reason}"
+        assert res.reason is not None and res.reason.startswith(f"{robot}: step {res.step}")
+        assert any(p in res.reason for p in _PHYSICAL), f"demo {i}: {res.reason}"
+        assert "exceeds" not in res.reason, f"demo {i}: a velocity spike: {res.reason}"
+        assert np.all(np.isfinite(res.q[: res.step]))
+    assert feasible == _EXPECTED[(robot, speed)]
 
 
 def test_package_reexports_and_placement_helpers() -> None:

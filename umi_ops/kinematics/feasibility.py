@@ -16,9 +16,9 @@ wins, otherwise the branch that got furthest is reported.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
-from functools import lru_cache
+from functools import lru_cache, partial
 from typing import Any
 
 import mink
@@ -139,9 +139,15 @@ class FeasibilityConfig:
     gripper: UmiGripperModel = field(default_factory=UmiGripperModel)
     max_iters: int = 25  # IK iterations per step (warm-started)
     max_iters_first: int = 300  # IK iterations for the first step of each seed
-    max_seeds: int = 4  # first-step seeds tried (home first)
+    max_seeds: int = 6  # IK branches tracked at most (first-step solutions, largest joint-limit margin first)
     ik_damping: float = 1e-3  # Levenberg-Marquardt damping of each IK step (keeps wrist/elbow from spinning)
     posture_cost: float = 0.02  # pull towards the seed's posture (redundancy resolution), before a final pure-TCP solve
+    posture_iters: int = 2  # IK iterations per step with the posture task, before the pure-TCP ones
+    posture_target: str = "previous"  # what the posture task pulls towards: "previous" step's q or the "start" q
+    speed_limited_ik: bool = True  # keep each step's IK within the joint speed limits (no jumps between branches)
+    null_space_gain: float = 0.01  # redundant arms: null-space step per unit gradient of log-manipulability (rad)
+    null_space_rate: float = 0.5  # cap (rad/s of execution time, per joint) on that null-space motion
+    joint_margin_weight: float = 0.1  # weight of the joint-limit barrier sum(log margins) next to log-manipulability
 
     def __post_init__(self) -> None:
         if not self.speed > 0:
@@ -212,6 +218,37 @@ def _cached_model(robot: str, placement: RobotPlacement, mount: ToolMount | None
     return build_model(robot, T_world_base, mount=mount, gripper=gripper, table=table, visuals=False)
 
 
+class _StepBox(mink.Limit):
+    """The joint speed limit of one trajectory step as an IK constraint.
+
+    mink's :class:`mink.VelocityLimit` bounds the displacement of a single QP step (``|dq| <= v dt``); the
+    IK of a trajectory step runs several QP iterations, so this limit bounds their sum instead: every
+    iteration keeps ``|q - q_prev| <= half_width`` (rad, per joint), with ``half_width = velocity_fraction *
+    v_max * dt`` for the step's execution time ``dt``. The IK then cannot jump to another branch or swing
+    the redundancy faster than the joints can move; inactive (no constraint) until :meth:`set`.
+    """
+
+    def __init__(self, nv: int) -> None:
+        self._G = np.vstack([np.eye(nv), -np.eye(nv)])
+        self.lower: FloatArray | None = None
+        self.upper: FloatArray | None = None
+
+    def set(self, q_prev: FloatArray | None, half_width: FloatArray | None = None) -> None:
+        """Centre the box on ``q_prev`` (rad) with ``half_width`` (rad); ``None`` switches it off."""
+        if q_prev is None or half_width is None:
+            self.lower = self.upper = None
+        else:
+            self.lower, self.upper = q_prev - half_width, q_prev + half_width
+
+    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float) -> mink.Constraint:
+        del dt  # the box is in configuration space: the step's time went into its width
+        if self.lower is None or self.upper is None:
+            return mink.Constraint()
+        q = configuration.q
+        return mink.Constraint(G=self._G, h=np.concatenate([np.maximum(self.upper - q, 0.0),
+                                                            np.maximum(q - self.lower, 0.0)]))
+
+
 class _Tracker:
     """IK, limit and collision checks for one robot model; reused across seeds of one trajectory."""
 
@@ -227,13 +264,18 @@ class _Tracker:
         self.configuration = mink.Configuration(m)
         self.data = self.configuration.data
         self.task = mink.FrameTask(TCP_SITE, "site", position_cost=1.0, orientation_cost=0.3, lm_damping=1e-3)
-        self.limits: list[mink.Limit] = [mink.ConfigurationLimit(m, gain=0.95)]
+        self.box = _StepBox(m.nv)
+        self.limits: list[mink.Limit] = [mink.ConfigurationLimit(m, gain=0.95), self.box]
         self.posture: mink.PostureTask | None = None
         if cfg.posture_cost > 0:  # the wrist roll (last joint) turns freely: it carries the demo's turns
             cost = np.full(m.nv, cfg.posture_cost)
             cost[m.joint(spec.joint_names[-1]).dofadr[0]] = 0.0
             self.posture = mink.PostureTask(m, cost=cost)
         self.site_id = m.site(TCP_SITE).id
+        self.jnt_ids = np.array([m.joint(j).id for j in spec.joint_names])
+        n = spec.n_joints
+        self._tri_ge = np.tri(n, dtype=bool).T  # [k, i]: i >= k (joint k moves link i)
+        self._tri_gt = np.tri(n, k=-1, dtype=bool).T  # [k, i]: i > k
         self.q_min = np.array(spec.q_min)
         self.q_max = np.array(spec.q_max)
         self.table_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM)
@@ -248,6 +290,38 @@ class _Tracker:
         self.pos_tol = cfg.pos_tol
         self.rot_tol = math.radians(cfg.rot_tol_deg)
 
+    def null_space_step(self, q: FloatArray, max_step: float) -> FloatArray:
+        """A joint step (rad) in the TCP Jacobian's null space at ``q`` that raises the manipulability.
+
+        Gradient ascent on ``log det(J J^T)`` of the TCP Jacobian (position rows divided by the arm's
+        reach so that metres and radians weigh alike), projected into the null space of J (the TCP does
+        not move, to first order) and capped at ``max_step`` rad per joint. It steers a redundant arm's
+        self-motion (the FR3's elbow swivel) away from configurations where two joint axes line up
+        (joints 1/3 at q2 = 0, joints 5/7 at q6 = pi), where the TCP could only go on with a fast joint
+        swing. Zero for arms without redundancy. The Jacobian derivative is analytic (serial chain of
+        hinges: dJ_i/dq_k = z_k x J_i for k <= i, z_i x Jv_k for k > i).
+        """
+        n = len(q)
+        if n <= 6 or self.cfg.null_space_gain <= 0:
+            return np.zeros(n)
+        self.configuration.update(q)
+        d = self.data
+        z = d.xaxis[self.jnt_ids]  # (n, 3) joint axes, world
+        Jv = _cross(z, d.site_xpos[self.site_id] - d.xanchor[self.jnt_ids])  # (n, 3) TCP linear velocity columns
+        L = self.spec.reach
+        J = np.vstack([Jv.T / L, z.T])  # (6, n)
+        A = J @ J.T
+        M = np.linalg.solve(A, J)  # (6, n) A^-1 J
+        dJv = np.where(self._tri_ge[:, :, None], _cross(z[:, None, :], Jv[None, :, :]),
+                       _cross(z[None, :, :], Jv[:, None, :]))  # (k, i, 3): d Jv_i / d q_k
+        dJw = np.where(self._tri_gt[:, :, None], _cross(z[:, None, :], z[None, :, :]), 0.0)
+        g = 2.0 * (np.einsum("kid,id->k", dJv, M[:3].T / L) + np.einsum("kid,id->k", dJw, M[3:].T))  # (n,)
+        lo, hi = np.maximum(q - self.q_min, 1e-3), np.maximum(self.q_max - q, 1e-3)
+        g += self.cfg.joint_margin_weight * (1.0 / lo - 1.0 / hi)
+        step = self.cfg.null_space_gain * (g - J.T @ (M @ g))  # (I - J^+ J) g, with J^+ = J^T A^-1
+        peak = float(np.max(np.abs(step)))
+        return step if peak <= max_step else step * (max_step / peak)
+
     def tcp_error(self, T_target: FloatArray) -> tuple[float, float]:
         """(position error m, rotation error rad) of the current TCP against ``T_target``."""
         p = self.data.site_xpos[self.site_id]
@@ -256,24 +330,26 @@ class _Tracker:
         c = 0.5 * (float(np.trace(R.T @ T_target[:3, :3])) - 1.0)
         return dp, math.acos(max(-1.0, min(1.0, c)))
 
-    def set_posture(self, q: FloatArray) -> None:
-        """The posture the redundancy is resolved towards (rad), e.g. the seed of a branch."""
-        if self.posture is not None:
-            self.posture.set_target(np.asarray(q, dtype=np.float64))
-
-    def solve(self, T_target: FloatArray, q0: FloatArray, iters: int) -> tuple[FloatArray, float, float]:
+    def solve(self, T_target: FloatArray, q0: FloatArray, iters: int, half_width: FloatArray | None = None,
+              posture: FloatArray | None = None, centre: FloatArray | None = None) -> tuple[FloatArray, float, float]:
         """IK from ``q0`` towards ``T_target`` (world); returns q and the residual (m, rad).
 
-        A few iterations with the posture task first (they pick where the arm's redundancy and wrist
-        go), then pure TCP iterations, which remove the small residual the posture task leaves.
+        ``half_width`` (rad per joint): keep every iterate within ``q0 +- half_width`` (the joint speed
+        limit of a trajectory step, see :class:`_StepBox`); None: unbounded. A few iterations with the
+        posture task first, pulling towards ``posture`` (default ``q0``): they resolve the redundancy and
+        the wrist near where the arm already is; then pure TCP iterations remove the small residual the
+        posture task leaves.
         """
         cfgn = self.configuration
         cfgn.update(q0)
+        self.box.set(q0 if centre is None else centre, half_width)
         self.task.set_target(mink.SE3.from_matrix(T_target))
+        if self.posture is not None:
+            self.posture.set_target(q0 if posture is None else posture)
         inner_p, inner_r = 0.25 * self.pos_tol, 0.25 * self.rot_tol
         dp, dr = self.tcp_error(T_target)
         with_posture: list[mink.Task] = [self.task] if self.posture is None else [self.task, self.posture]
-        n_posture = 2 if self.posture is not None else 0
+        n_posture = self.cfg.posture_iters if self.posture is not None else 0
         for k in range(iters):
             tasks = with_posture if k < n_posture else [self.task]
             if k >= n_posture and dp < inner_p and dr < inner_r:
@@ -286,6 +362,7 @@ class _Tracker:
                 dp, dr = dp_new, dr_new
                 break  # no more progress, and good enough
             dp, dr = dp_new, dr_new
+        self.box.set(None)
         return cfgn.q.copy(), dp, dr
 
     def solve_from_seed(self, T_target: FloatArray, seed: FloatArray, n_sub: int, iters: int
@@ -299,8 +376,8 @@ class _Tracker:
         q = np.asarray(seed, dtype=np.float64)
         for s in np.linspace(0.0, 1.0, n_sub + 1)[1:]:
             Ts = se3.make_T(slerp(s).as_matrix(), (1 - s) * T0[:3, 3] + s * T_target[:3, 3])
-            q, _, _ = self.solve(Ts, q, 4)
-        return self.solve(T_target, q, iters)
+            q, _, _ = self.solve(Ts, q, 4, posture=seed)
+        return self.solve(T_target, q, iters, posture=seed)
 
     def collision(self) -> str | None:
         """A description of the first contact at the configuration last solved, or None."""
@@ -336,6 +413,33 @@ class _Tracker:
         return f"TCP out of reach of this IK branch (singularity or workspace boundary): {resid}"
 
 
+    def tracking_failure(self, where: str, T_target: FloatArray, q_prev: FloatArray, q: FloatArray, dp: float,
+                         dr: float, dt: float) -> str:
+        """Why a trajectory step's IK (from ``q_prev``, within ``dt`` s) left a residual: joint speed or reach.
+
+        Solves again without the speed limit: if the pose is reachable from there, the arm could be at the
+        pose but not that soon (velocity); otherwise it is a reach, joint-limit or singularity failure.
+        """
+        if not self.cfg.speed_limited_ik:
+            return f"{where}: {self.ik_failure(T_target, q, dp, dr)}"
+        q_free, dp_f, dr_f = self.solve(T_target, q, self.cfg.max_iters_first)
+        if dp_f > self.pos_tol or dr_f > self.rot_tol:
+            return f"{where}: {self.ik_failure(T_target, q_free, dp_f, dr_f)}"
+        v_lim = self.cfg.velocity_fraction * np.asarray(self.spec.v_max)
+        v = np.abs(q_free - q_prev) / dt
+        j = int(np.argmax(v / v_lim))
+        return (f"{where}: cannot follow within the joint velocity limits at speed {self.cfg.speed:g}x: with every joint at "
+                f"most {self.cfg.velocity_fraction:.0%} of its limit the IK leaves {dp * 1000:.0f} mm / "
+                f"{math.degrees(dr):.1f} deg; the nearest solution needs joint {self.spec.joint_names[j]} velocity "
+                f"{v[j]:.2f} rad/s (limit {v_lim[j]:.2f} rad/s)")
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Cross product over the last axis (broadcasting; faster than np.cross for small arrays)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def _fmt_step(i: int, t: float) -> str:
     return f"step {i} (t={t:.2f} s)"
 
@@ -349,6 +453,10 @@ class _Attempt:
     max_pos_err: float
     max_rot_err: float
     seed: int
+    explain: Callable[[], str] | None = None  # works out ``reason`` when it is None (see _track)
+
+    def why(self) -> str | None:
+        return self.explain() if self.reason is None and self.explain is not None else self.reason
 
 
 def _track(tr: _Tracker, T: FloatArray, t_exec: FloatArray, t_demo: FloatArray, q_first: FloatArray,
@@ -366,18 +474,25 @@ def _track(tr: _Tracker, T: FloatArray, t_exec: FloatArray, t_demo: FloatArray, 
             qi, dp, dr = q_first, *first_err
             tr.configuration.update(qi)
         else:
-            qi, dp, dr = tr.solve(T[i], q[i - 1], cfg.max_iters)
+            dt = t_exec[i] - t_exec[i - 1]
+            half = v_lim * dt if cfg.speed_limited_ik else None
+            q_start = q[i - 1] + tr.null_space_step(q[i - 1], cfg.null_space_rate * dt)
+            posture = q_start if cfg.posture_target == "previous" else q[0]
+            qi, dp, dr = tr.solve(T[i], q_start, cfg.max_iters, half_width=half, posture=posture, centre=q[i - 1])
         if dp > tr.pos_tol or dr > tr.rot_tol:
-            return _Attempt(q, i, f"{_fmt_step(i, t_demo[i])}: {tr.ik_failure(T[i], qi, dp, dr)}",
-                            max_vf, max_p, max_r, seed)
+            if i == 0:
+                return _Attempt(q, i, f"{_fmt_step(i, t_demo[i])}: {tr.ik_failure(T[i], qi, dp, dr)}",
+                                max_vf, max_p, max_r, seed)
+            # the reason costs a full IK solve: worked out only for the branch that gets reported
+            return _Attempt(q, i, None, max_vf, max_p, max_r, seed,
+                            partial(tr.tracking_failure, _fmt_step(i, t_demo[i]), T[i], q[i - 1].copy(), qi, dp, dr, dt))
         if np.any(qi < tr.q_min - 1e-6) or np.any(qi > tr.q_max + 1e-6):
             j = int(np.argmax(np.maximum(tr.q_min - qi, qi - tr.q_max)))
             return _Attempt(q, i, f"{_fmt_step(i, t_demo[i])}: joint limit: {spec.joint_names[j]} at "
                             f"{qi[j]:.3f} rad outside [{tr.q_min[j]:.3f}, {tr.q_max[j]:.3f}]", max_vf, max_p, max_r, seed)
         if i > 0:
-            dt = t_exec[i] - t_exec[i - 1]
             v = (qi - q[i - 1]) / dt
-            over = np.abs(v) - v_lim
+            over = np.abs(v) - v_lim * (1 + 1e-6)
             if np.any(over > 0):
                 j = int(np.argmax(over / v_lim))
                 return _Attempt(q, i, f"{_fmt_step(i, t_demo[i])}: joint {spec.joint_names[j]} velocity "
@@ -431,16 +546,23 @@ def check_trajectory(
         raise ValueError(f"robot {robot}: t_s must increase strictly; step {i} has t={t[i]:.4f} s after {t[i - 1]:.4f} s")
     t_exec = (t - t[0]) / cfg.speed
     tr = _Tracker(spec, place, cfg)
-    seeds = [np.asarray(spec.home), *(np.asarray(s) for s in spec.ik_seeds)][: cfg.max_seeds]
-    best: _Attempt | None = None
-    tried: list[FloatArray] = []
+    seeds = [np.asarray(spec.home), *(np.asarray(s) for s in spec.ik_seeds)]
+    branches: list[tuple[int, FloatArray, float, float]] = []  # (seed index, q0, residual m, rad)
     for k, seed in enumerate(seeds):
-        tr.set_posture(seed)
-        q0, dp, dr = tr.solve_from_seed(T[0], seed, 20, cfg.max_iters_first)
-        if any(np.max(np.abs(q0 - qt)) < 0.05 for qt in tried):
-            continue  # converged to a branch already tracked
-        tried.append(q0)
-        tr.set_posture(q0)
+        q0, dp, dr = tr.solve_from_seed(T[0], seed, 10, cfg.max_iters_first)
+        if not any(np.max(np.abs(q0 - b[1])) < 0.05 for b in branches):  # else: a branch already found
+            branches.append((k, q0, dp, dr))
+
+    def rank(b: tuple[int, FloatArray, float, float]) -> tuple[bool, float]:
+        """Solved first, then the largest joint-limit margin (rad) of the first pose."""
+        solved = b[2] <= tr.pos_tol and b[3] <= tr.rot_tol
+        return (not solved, -float(np.min(np.minimum(b[1] - tr.q_min, tr.q_max - b[1]))))
+
+    branches.sort(key=rank)
+    best: _Attempt | None = None
+    tried = 0
+    for k, q0, dp, dr in branches[: cfg.max_seeds]:
+        tried += 1
         att = _track(tr, T, t_exec, t, q0, (dp, dr), k)
         if att.fail_step is None:
             best = att
@@ -451,9 +573,9 @@ def check_trajectory(
     fs = best.fail_step
     return FeasibilityResult(
         robot=robot, feasible=fs is None, step=fs, t_s=None if fs is None else float(t[fs]),
-        reason=None if best.reason is None else f"{robot}: {best.reason}", q=best.q, speed=cfg.speed,
+        reason=None if fs is None else f"{robot}: {best.why()}", q=best.q, speed=cfg.speed,
         max_velocity_fraction=best.max_vel_frac, max_pos_err=best.max_pos_err,
-        max_rot_err_deg=math.degrees(best.max_rot_err), seed=best.seed, attempts=len(tried),
+        max_rot_err_deg=math.degrees(best.max_rot_err), seed=best.seed, attempts=tried,
     )
 
 

@@ -279,8 +279,11 @@ def robot_spec(name: str) -> RobotSpec:
             home=(0.0, 0.3, 0.0, -2.2, 0.0, 2.5, 0.0), reach=0.855, forward_yaw=0.0,
             mount=FRANKA_MOUNT,
             base_body="fr3_link0", grounded_bodies=("fr3_link0", "fr3_link1"),
+            # the wrist roll (joint 7) turns only +-173 deg and the elbow swivel (joints 1/3) decides which
+            # singularities a path meets: seeds with the roll turned both ways and the elbow swung out
             ik_seeds=((0.0, 0.6, 0.0, -1.8, 0.0, 2.4, 0.0), (0.0, 0.3, 0.0, -2.2, 0.0, 2.5, 1.5),
-                      (0.0, 0.3, 0.0, -2.2, 0.0, 2.5, -1.5)),
+                      (0.0, 0.3, 0.0, -2.2, 0.0, 2.5, -1.5), (-1.7, -1.2, 1.5, -2.4, 1.9, 2.0, 0.0),
+                      (1.5, 0.3, -1.5, -2.2, 0.0, 2.5, 0.0)),
         )
     raise ValueError(f"unknown robot {name!r}; known robots: {', '.join(ROBOT_NAMES)}")
 
