@@ -153,8 +153,9 @@ def _demo(index: int) -> tuple[np.ndarray, np.ndarray, bool]:
 # Ground truth at the default placement, speed 1.0 and 0.5 (demo index -> feasible); "half turn" demos
 # (handle_started_away) turn the gripper ~180 deg to put the handle to the left. Why the others fail:
 # - UR5e demos 2 and 6 (half turn): the forearm touches the gripper during the turn (self-collision);
-# - FR3 demos 2 and 6 (half turn): the place pose is out of the FR3's reach within its joint limits (no IK
-#   solution from any seed); FR3 demo 0 (half turn) at 1x: joint 1 runs into its limit during the turn;
+# - FR3 demos 2 and 6 (half turn): the turn leads to poses out of the FR3's reach within its joint limits
+#   (no IK solution from 60 random seeds; at 1x demo 6 fails one step earlier, on joint 4 speed);
+#   FR3 demo 0 (half turn) at 1x: joint 1 runs into its limit during the turn;
 # - FR3 demo 5 (short way): the wrist must turn close to joint 7's +-173 deg limit on the way to the cup,
 #   too fast at 1x (velocity), against joint 6's limit at 0.5x.
 _EXPECTED = {

@@ -2,15 +2,20 @@
 
 A demo is a TCP trajectory ``T_world_tcp`` (N,4,4) in the world (table tag) frame with its step
 times ``t_s`` (N,) in seconds. The arm stands at a :class:`RobotPlacement`; the check solves IK
-step by step with mink (each step warm-started from the previous one so that the joint path is
-continuous), checks the joint velocity (and optionally acceleration) of the path run at
-``demo time / speed``, and checks self-collisions and collisions with the table (a box whose top is
-the world plane z = 0). The first offending step and a readable reason come back in a
-:class:`FeasibilityResult`.
+step by step with mink, each step warm-started from the previous one and constrained to the joint
+speed limits: the joints may move at most ``velocity_fraction * v_max * dt`` in a step whose execution
+time (``demo time / speed``) is ``dt`` (:class:`_StepBox`), so the IK cannot jump between branches
+or swing a redundant arm's elbow faster than it can move. A step whose pose the speed-limited IK
+cannot reach fails with "cannot follow within the joint velocity limits" when the pose is reachable
+without the limit, otherwise on reach, a joint limit or a singularity. A posture task pulls the
+redundancy towards the previous step's configuration. The check also looks at self-collisions and
+collisions with the table (a box whose top is the world plane z = 0), and optionally the joint
+acceleration. The first offending step and a readable reason come back in a :class:`FeasibilityResult`.
 
 Several first-step IK seeds (the robot's home and its :attr:`RobotSpec.ik_seeds`) give different
-IK branches (elbow up/down, wrist flips); the first branch that makes the whole trajectory feasible
-wins, otherwise the branch that got furthest is reported.
+IK branches (elbow up/down and swung out, wrist flips); they are tracked in order of the first pose's
+joint-limit margin (largest first, at most ``max_seeds``); the first branch that makes the whole
+trajectory feasible wins, otherwise the branch that got furthest is reported.
 """
 
 from __future__ import annotations
@@ -52,12 +57,13 @@ class RobotPlacement:
 
     Default: at the demonstrator's right, just off the table's near edge (x = 0.35, y = -0.45, on the
     table plane), facing the middle of the task area (yaw 128 deg). A search over bases along the
-    demonstrator's side of the table (x in [0, 0.5], y in [-0.6, -0.4], yaw in [90, 160] deg) found
+    demonstrator's side of the table (x in [0, 0.55], y in [-0.65, -0.4], yaw in [90, 160] deg) found
     none that makes every default cup_arrangement demo feasible: straight in front of the demonstrator
     (0, -0.6) the first poses sit over the base and the place poses of the half-turn demos (the gripper
-    turned ~180 deg to face the demonstrator) are 0.94 m from the shoulder, beyond both arms' reach; the
-    corner chosen here keeps every pose within 0.25-0.75 m of the base. The demos that still fail are
-    the half-turn ones, on wrist speed during the turn (see tests/kinematics).
+    turned ~180 deg to face the demonstrator) are 0.94 m from the shoulder, beyond both arms' reach;
+    further from the table fails more demos on reach; the yaw hardly matters (joint 1 takes it up). The
+    corner chosen here keeps every pose within 0.25-0.82 m of the base. The demos that still fail are
+    listed in tests/kinematics.
     """
 
     x: float = 0.35
@@ -145,9 +151,6 @@ class FeasibilityConfig:
     posture_iters: int = 2  # IK iterations per step with the posture task, before the pure-TCP ones
     posture_target: str = "previous"  # what the posture task pulls towards: "previous" step's q or the "start" q
     speed_limited_ik: bool = True  # keep each step's IK within the joint speed limits (no jumps between branches)
-    null_space_gain: float = 0.01  # redundant arms: null-space step per unit gradient of log-manipulability (rad)
-    null_space_rate: float = 0.5  # cap (rad/s of execution time, per joint) on that null-space motion
-    joint_margin_weight: float = 0.1  # weight of the joint-limit barrier sum(log margins) next to log-manipulability
 
     def __post_init__(self) -> None:
         if not self.speed > 0:
@@ -272,10 +275,6 @@ class _Tracker:
             cost[m.joint(spec.joint_names[-1]).dofadr[0]] = 0.0
             self.posture = mink.PostureTask(m, cost=cost)
         self.site_id = m.site(TCP_SITE).id
-        self.jnt_ids = np.array([m.joint(j).id for j in spec.joint_names])
-        n = spec.n_joints
-        self._tri_ge = np.tri(n, dtype=bool).T  # [k, i]: i >= k (joint k moves link i)
-        self._tri_gt = np.tri(n, k=-1, dtype=bool).T  # [k, i]: i > k
         self.q_min = np.array(spec.q_min)
         self.q_max = np.array(spec.q_max)
         self.table_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, TABLE_GEOM)
@@ -290,38 +289,6 @@ class _Tracker:
         self.pos_tol = cfg.pos_tol
         self.rot_tol = math.radians(cfg.rot_tol_deg)
 
-    def null_space_step(self, q: FloatArray, max_step: float) -> FloatArray:
-        """A joint step (rad) in the TCP Jacobian's null space at ``q`` that raises the manipulability.
-
-        Gradient ascent on ``log det(J J^T)`` of the TCP Jacobian (position rows divided by the arm's
-        reach so that metres and radians weigh alike), projected into the null space of J (the TCP does
-        not move, to first order) and capped at ``max_step`` rad per joint. It steers a redundant arm's
-        self-motion (the FR3's elbow swivel) away from configurations where two joint axes line up
-        (joints 1/3 at q2 = 0, joints 5/7 at q6 = pi), where the TCP could only go on with a fast joint
-        swing. Zero for arms without redundancy. The Jacobian derivative is analytic (serial chain of
-        hinges: dJ_i/dq_k = z_k x J_i for k <= i, z_i x Jv_k for k > i).
-        """
-        n = len(q)
-        if n <= 6 or self.cfg.null_space_gain <= 0:
-            return np.zeros(n)
-        self.configuration.update(q)
-        d = self.data
-        z = d.xaxis[self.jnt_ids]  # (n, 3) joint axes, world
-        Jv = _cross(z, d.site_xpos[self.site_id] - d.xanchor[self.jnt_ids])  # (n, 3) TCP linear velocity columns
-        L = self.spec.reach
-        J = np.vstack([Jv.T / L, z.T])  # (6, n)
-        A = J @ J.T
-        M = np.linalg.solve(A, J)  # (6, n) A^-1 J
-        dJv = np.where(self._tri_ge[:, :, None], _cross(z[:, None, :], Jv[None, :, :]),
-                       _cross(z[None, :, :], Jv[:, None, :]))  # (k, i, 3): d Jv_i / d q_k
-        dJw = np.where(self._tri_gt[:, :, None], _cross(z[:, None, :], z[None, :, :]), 0.0)
-        g = 2.0 * (np.einsum("kid,id->k", dJv, M[:3].T / L) + np.einsum("kid,id->k", dJw, M[3:].T))  # (n,)
-        lo, hi = np.maximum(q - self.q_min, 1e-3), np.maximum(self.q_max - q, 1e-3)
-        g += self.cfg.joint_margin_weight * (1.0 / lo - 1.0 / hi)
-        step = self.cfg.null_space_gain * (g - J.T @ (M @ g))  # (I - J^+ J) g, with J^+ = J^T A^-1
-        peak = float(np.max(np.abs(step)))
-        return step if peak <= max_step else step * (max_step / peak)
-
     def tcp_error(self, T_target: FloatArray) -> tuple[float, float]:
         """(position error m, rotation error rad) of the current TCP against ``T_target``."""
         p = self.data.site_xpos[self.site_id]
@@ -331,7 +298,7 @@ class _Tracker:
         return dp, math.acos(max(-1.0, min(1.0, c)))
 
     def solve(self, T_target: FloatArray, q0: FloatArray, iters: int, half_width: FloatArray | None = None,
-              posture: FloatArray | None = None, centre: FloatArray | None = None) -> tuple[FloatArray, float, float]:
+              posture: FloatArray | None = None) -> tuple[FloatArray, float, float]:
         """IK from ``q0`` towards ``T_target`` (world); returns q and the residual (m, rad).
 
         ``half_width`` (rad per joint): keep every iterate within ``q0 +- half_width`` (the joint speed
@@ -342,7 +309,7 @@ class _Tracker:
         """
         cfgn = self.configuration
         cfgn.update(q0)
-        self.box.set(q0 if centre is None else centre, half_width)
+        self.box.set(q0, half_width)
         self.task.set_target(mink.SE3.from_matrix(T_target))
         if self.posture is not None:
             self.posture.set_target(q0 if posture is None else posture)
@@ -434,12 +401,6 @@ class _Tracker:
                 f"{v[j]:.2f} rad/s (limit {v_lim[j]:.2f} rad/s)")
 
 
-def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Cross product over the last axis (broadcasting; faster than np.cross for small arrays)."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-
-
 def _fmt_step(i: int, t: float) -> str:
     return f"step {i} (t={t:.2f} s)"
 
@@ -476,9 +437,8 @@ def _track(tr: _Tracker, T: FloatArray, t_exec: FloatArray, t_demo: FloatArray, 
         else:
             dt = t_exec[i] - t_exec[i - 1]
             half = v_lim * dt if cfg.speed_limited_ik else None
-            q_start = q[i - 1] + tr.null_space_step(q[i - 1], cfg.null_space_rate * dt)
-            posture = q_start if cfg.posture_target == "previous" else q[0]
-            qi, dp, dr = tr.solve(T[i], q_start, cfg.max_iters, half_width=half, posture=posture, centre=q[i - 1])
+            posture = q[i - 1] if cfg.posture_target == "previous" else q[0]
+            qi, dp, dr = tr.solve(T[i], q[i - 1], cfg.max_iters, half_width=half, posture=posture)
         if dp > tr.pos_tol or dr > tr.rot_tol:
             if i == 0:
                 return _Attempt(q, i, f"{_fmt_step(i, t_demo[i])}: {tr.ik_failure(T[i], qi, dp, dr)}",
