@@ -92,6 +92,20 @@ def test_leaving_reach_fails_at_that_step(robot: str) -> None:
 
 
 @pytest.mark.parametrize("robot", ROBOTS)
+def test_gliding_out_of_reach_is_reported_as_reach(robot: str) -> None:
+    """Near the workspace edge joint speeds blow up a step or two before the pose leaves the reach;
+    the reason names the reach first, and the step the arm could no longer follow."""
+    T0 = _front_pose(robot)
+    base = DEFAULT_PLACEMENT
+    d = T0[:3, 3] - np.array([base.x, base.y, 0.0])
+    u = d / np.linalg.norm(d[:2]) * np.array([1, 1, 0])
+    T = np.stack([T0] * 5 + [se3.make_T(T0[:3, :3], T0[:3, 3] + 0.05 * k * u) for k in range(1, 16)])
+    res = check_trajectory(robot, T, np.arange(len(T)) * 0.1)  # 0.5 m/s outwards
+    assert not res.feasible and res.step is not None and res.step > 5
+    assert res.reason is not None and ("leaves the reach" in res.reason or "out of reach:" in res.reason)
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
 def test_too_fast_fails_on_velocity(robot: str) -> None:
     T0 = _front_pose(robot)
     n = 11  # a 60 degree turn about the approach axis in 1 s

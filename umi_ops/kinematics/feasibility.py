@@ -531,9 +531,21 @@ def check_trajectory(
             best = att
     assert best is not None
     fs = best.fail_step
+    reason = None if fs is None else f"{robot}: {best.why()}"
+    if fs is not None and "out of reach:" not in (reason or ""):
+        # Near the edge of the workspace joint speeds blow up before the pose itself is out of reach:
+        # when the demo goes on to leave the reach, that is the reason to give first.
+        p_flange = (T[fs:] @ tr.T_tcp_flange)[:, :3, 3]
+        dist = np.linalg.norm(p_flange - tr.shoulder_world, axis=1)
+        out = np.flatnonzero(dist > spec.reach)
+        if len(out):
+            j = fs + int(out[0])
+            reason = (f"{robot}: the demo leaves the reach: {_fmt_step(j, float(t[j]))}: flange target "
+                      f"{float(dist[out[0]]):.2f} m from the shoulder (reach {spec.reach:.3f} m); the arm cannot "
+                      f"follow from {best.why()}")
     return FeasibilityResult(
         robot=robot, feasible=fs is None, step=fs, t_s=None if fs is None else float(t[fs]),
-        reason=None if fs is None else f"{robot}: {best.why()}", q=best.q, speed=cfg.speed,
+        reason=reason, q=best.q, speed=cfg.speed,
         max_velocity_fraction=best.max_vel_frac, max_pos_err=best.max_pos_err,
         max_rot_err_deg=math.degrees(best.max_rot_err), seed=best.seed, attempts=tried,
     )
