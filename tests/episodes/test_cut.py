@@ -45,6 +45,7 @@ def test_single_demo_is_one_episode_with_steps_at_10_hz() -> None:
     # Each step takes the frame nearest to its time on the 10 Hz grid.
     assert [s["frame_idx"] for s in steps[:4]] == [0, 3, 6, 9]
     assert np.isclose(steps[10]["tcp_x"], 0.001 * steps[10]["frame_idx"])
+    assert steps[10]["rel_x"] is None  # one gripper: no relative pose
 
 
 def test_lost_stretches_trim_split_and_reject_short_pieces() -> None:
@@ -75,6 +76,12 @@ def test_bimanual_pair_is_synchronized_and_unpaired_demos_say_why() -> None:
     by = {(s["step_idx"], s["robot_idx"]): s for s in steps}
     for k in range(pair["n_steps"]):
         assert by[(k, 0)]["video_id"] == "s/L" and by[(k, 1)]["video_id"] == "s/R"
+    # Each gripper's pose in the other's TCP frame: robot 0's is the inverse of robot 1's.
+    T0 = se3.poses_from_columns("rel", {c: np.array([by[(k, 0)][c] for k in range(5)]) for c in se3.pose_column_names("rel")})
+    T1 = se3.poses_from_columns("rel", {c: np.array([by[(k, 1)][c] for k in range(5)]) for c in se3.pose_column_names("rel")})
+    assert np.allclose(T0 @ T1, np.eye(4), atol=1e-9)
+    want = by[(3, 1)]["tcp_x"] - by[(3, 0)]["tcp_x"]  # same orientation: the offset along x
+    assert np.isclose(by[(3, 1)]["rel_x"], want) and abs(want) <= 0.0011
     rej = eps["s/X"]
     assert not rej["valid"] and "X.MP4: rejected" in rej["reject_reason"] and "overlaps" in rej["reject_reason"]
     assert rej["reject_kind"] == "video_rejected"

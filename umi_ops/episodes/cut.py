@@ -17,7 +17,8 @@ tags). Per demonstration:
 Steps are on a grid at ``freq_hz`` from the episode start. For two grippers the grid runs
 where both are usable, and each step takes, per gripper, the nearest usable frame within
 ``max_sync_s`` (1/60 s, as the UMI paper does); a step without one for both grippers ends
-the piece there. Tables: :data:`EPISODES_SCHEMA` and :data:`STEPS_SCHEMA` (DESIGN.md section 5;
+the piece there. Each step of a pair also holds ``rel_*``: that gripper's TCP pose in the other
+gripper's TCP frame (the policy's inter-gripper proprioception, DESIGN.md section 7). Tables: :data:`EPISODES_SCHEMA` and :data:`STEPS_SCHEMA` (DESIGN.md section 5;
 the ``feasible_<robot>`` columns are added by the kinematic filter).
 """
 
@@ -63,6 +64,8 @@ STEPS_SCHEMA = pa.schema([
     pa.field("frame_idx", pa.int32(), nullable=False),
     pa.field("gripper_width", pa.float64(), nullable=False),
     *[pa.field(c, pa.float64(), nullable=False) for c in se3.pose_column_names("tcp")],
+    # Two grippers: this gripper's TCP pose in the other gripper's TCP frame (null for one gripper).
+    *[pa.field(c, pa.float64()) for c in se3.pose_column_names("rel")],
 ])
 
 USABLE_STATES = ("tracked", "inertial")
@@ -187,12 +190,17 @@ def _demo_episodes(scene: str, base_id: str, tracks: list[_Track], cfg: EpisodeC
         episodes.append(row)
         if not row["valid"]:
             continue
+        poses = [se3.poses_from_columns("tcp", {c: v[rows[r, a:b]] for c, v in tk.tcp.items()})
+                 for r, tk in enumerate(tracks)]
+        rel = ([se3.pose_columns("rel", se3.inv(poses[1 - r]) @ poses[r]) for r in range(2)]
+               if len(tracks) == 2 else None)
         for k in range(a, b):
             for r, tk in enumerate(tracks):
                 i = int(rows[r, k])
                 steps.append({"episode_id": eid, "step_idx": k - a, "robot_idx": r, "t_ns": int(grid[k]),
                               "video_id": tk.video_id, "frame_idx": int(tk.frame_idx[i]),
-                              "gripper_width": float(tk.width[i]), **{c: float(v[i]) for c, v in tk.tcp.items()}})
+                              "gripper_width": float(tk.width[i]), **{c: float(v[i]) for c, v in tk.tcp.items()},
+                              **({c: float(v[k - a]) for c, v in rel[r].items()} if rel else {})})
     episodes.sort(key=lambda e: (e["start_t_ns"], e["episode_id"]))
     if not episodes:
         episodes.append(_rejected(scene, f"{base_id}-0", tracks, "not_synchronized", "no stretch where every gripper is usable "
