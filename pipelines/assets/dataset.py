@@ -6,6 +6,7 @@ from dagster import (
     AssetExecutionContext,
     AutomationCondition,
     Config,
+    Failure,
     MaterializeResult,
     MetadataValue,
     asset,
@@ -36,6 +37,9 @@ def training_dataset(context: AssetExecutionContext, config: DatasetConfig, umi:
 
     sel = select_episodes(umi.path, scenes=config.scenes, where=config.where)
     context.log.info(f"{sel.episodes.num_rows} episodes selected ({sel.sql})")
+    if not sel.episodes.num_rows:
+        raise Failure(description=f"no valid episode matches the selection: {sel.sql}; "
+                                  "see `umi sql \"SELECT scene, valid, reject_reason FROM episodes\"`")
     out_dir = Path(umi.path) / "artifacts" / "training_dataset" / config.name
     build = BuildConfig(image_width=config.image_size, image_height=config.image_size, mirror_swap=config.mirror_swap,
                         task=config.task or ", ".join(sorted(set(sel.episodes.column("scene").to_pylist()))))

@@ -186,6 +186,11 @@ def test_bad_files_are_rows_and_checks_report(data_root: Path) -> None:
     assert got["EMPTY.MP4"][0] == "error" and "EMPTY.MP4" in got["EMPTY.MP4"][1]
     assert got["NOTES.MP4"][0] == "error" and "NOTES.MP4" in got["NOTES.MP4"][1]
     assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in raw.iterdir()} == before
+    # No map, so no usable frame: the demo is a rejected episode that says so; no dataset can be built.
+    _, eps = query(data_root, "SELECT video_ids, valid, reject_kind, reject_reason FROM episodes WHERE scene = 'bad'")
+    assert [(e[1], e[2]) for e in eps] == [(False, "no_usable_frames")] and "COPY_OF_DEMO" in str(eps[0][0])
+    d = CliRunner().invoke(app, ["dataset", "--scene", "bad"])
+    assert d.exit_code == 1 and "no valid episode matches the selection" in d.output
 
 
 def test_umi_run_all_skips_scenes_still_being_copied(data_root: Path) -> None:
