@@ -72,6 +72,8 @@ def _tables(scene_dir: Path, file_name: str, n_episodes: int, steps_per_episode:
         steps["gripper_width"] += gt.column("gripper_width").to_numpy()[rows].tolist()
         for c in se3.pose_column_names("tcp"):
             steps[c] += gt.column(c).to_numpy()[rows].tolist()
+        for c in se3.pose_column_names("rel"):  # one gripper: no relative pose
+            steps[c] += [None] * n
     videos = pa.table({"video_id": [vid], "path": [str(scene_dir / "raw_videos" / file_name)]})
     return (pa.Table.from_pylist(eps, schema=EPISODES_SCHEMA), pa.table(steps, schema=STEPS_SCHEMA), videos)
 
