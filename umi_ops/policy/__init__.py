@@ -1,0 +1,1 @@
+"""Diffusion Policy on UMI data: representation, dataset, normalizer, model, training, checkpoints."""
