@@ -3,9 +3,11 @@
 One sample per current step ``t`` of every selected episode (episode ``e`` spans steps
 ``[start, end)``): images and low-dim observation at ``t - (To-1)*s, ..., t``, actions at
 ``t, t + s, ..., t + (Ta-1)*s`` (``s`` = ``down_sample_steps``). Indices before the episode's
-first step repeat the first step, indices past its last step repeat the last step, as UMI's
-``SequenceSampler`` pads (UMI clips low-dim indices the same way; with ``action_padding``
-False, UMI's default, steps whose action horizon runs past the episode end are skipped).
+first step repeat the first step, indices past its last step repeat the last step. UMI's
+``SequenceSampler`` clips low-dim observation indices the same way; for images it repeats
+the oldest in-episode frame of the down-sampled window and for actions the last sampled step,
+which is the same as here when ``s`` is 1. UMI's configs set ``action_padding`` False, which
+skips the steps whose action horizon runs past the episode end; here padding is the default.
 
 A sample (:meth:`PolicyDataset.__getitem__`), un-normalized, ready for the default collate::
 
