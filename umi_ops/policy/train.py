@@ -1,0 +1,584 @@
+"""Train a Diffusion Policy on an exported training dataset: resumable, single- or multi-process (DDP).
+
+:func:`train` reads the dataset folder (:class:`~umi_ops.policy.data.PolicyDataset`), holds out
+whole episodes for validation (:func:`~umi_ops.policy.data.split_episodes`), fits the normalizer on
+the training episodes, and runs AdamW (paper: lr 3e-4, betas 0.95/0.999, weight decay 1e-6) with a
+cosine schedule after a linear warm-up and an EMA of the weights (Diffusion Policy's power-0.75
+schedule, decay up to 0.9999). Output folder ``out_dir``::
+
+    model.safetensors, config.json   the policy checkpoint (EMA weights, normalizer inside),
+                                     :mod:`umi_ops.policy.checkpoint`; what to deploy
+    train_state.safetensors          everything to resume: raw and EMA weights, optimizer moments,
+                                     the schedule, step, RNG states, loss and validation history
+
+Both are rewritten every ``checkpoint_every`` steps and at the end, each file atomically. Run again
+with the same ``out_dir`` after a kill and training resumes from the step in ``train_state``; with
+``seed`` fixed and ``num_workers`` any, the resumed run draws exactly the batches and noise the
+uninterrupted run would have (the sampler order is a function of ``seed`` and the epoch, the
+per-step noise generator a function of ``seed``, rank and step).
+
+Validation (every ``val_every`` steps, on the EMA model in eval mode, fixed noise): the diffusion
+loss, and the error of DDIM-predicted actions against the demonstrated ones, in the relative TCP
+frame whatever the action representation: ``pos_mm``, ``rot_deg``, ``width_mm`` over the whole
+horizon and ``*_exec`` over the ``n_action_steps`` executed.
+
+With ``torchrun`` (``WORLD_SIZE > 1``) every process trains on its shard (``DistributedSampler``)
+of a ``DistributedDataParallel`` model (gloo on CPU, nccl on CUDA); only rank 0 validates and
+writes. Mixed precision (bf16 autocast) is used on CUDA only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Generic, TypeVar, cast
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from diffusers.optimization import get_scheduler
+from safetensors.torch import load as load_bytes
+from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler
+from tqdm import tqdm
+
+from umi_ops.policy.checkpoint import CONFIG_FILE, MODEL_FILE, save_checkpoint, save_tensors
+from umi_ops.policy.data import PolicyDataConfig, PolicyDataset, dataset_stats_for_normalizer, split_episodes
+from umi_ops.policy.model import PRESETS, DiffusionPolicy, PolicyConfig, policy_config
+from umi_ops.policy.normalizer import Normalizer
+from umi_ops.policy.representation import action_errors, actions_to_poses, check_repr, mat_to_pose9d
+
+__all__ = ["EMA", "STATE_FILE", "TrainConfig", "TrainResult", "relative_equivalent", "train"]
+
+STATE_FILE = "train_state.safetensors"
+_STATE_FORMAT = "umi_ops.policy.train_state/1"
+
+
+@dataclass
+class TrainConfig:
+    """Training settings; defaults follow UMI's Diffusion Policy config where it has one.
+
+    ``down_sample_steps`` None: ``round(dataset fps / policy_hz)`` (UMI: 60 Hz video, 3 steps, 20 Hz).
+    ``policy_overrides``: :class:`~umi_ops.policy.model.PolicyConfig` fields over the preset's
+    (e.g. ``{"unet_channels": (32, 64)}``, ``{"encoder": "clip_vit_b16", "encoder_weights": PATH}``).
+    """
+
+    preset: str = "small"
+    max_steps: int = 2000
+    batch_size: int = 64
+    lr: float = 3e-4
+    betas: tuple[float, float] = (0.95, 0.999)
+    eps: float = 1e-8
+    weight_decay: float = 1e-6
+    lr_schedule: str = "cosine"  # any diffusers.optimization scheduler name
+    warmup_steps: int = 500
+    ema: bool = True
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    val_fraction: float = 0.1  # of the episodes, held out
+    val_every: int = 500
+    val_batches: int = 8
+    checkpoint_every: int = 500
+    log_every: int = 10
+    seed: int = 42
+    num_workers: int = 0
+    mixed_precision: bool = True  # bf16 autocast, CUDA only
+    device: str | None = None  # None: cuda (cuda:LOCAL_RANK under torchrun) when available, else cpu
+    action_repr: str = "relative"
+    obs_horizon: int = 2
+    action_horizon: int = 16
+    n_action_steps: int = 8
+    down_sample_steps: int | None = None
+    policy_hz: float = 20.0
+    policy_overrides: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.betas = (float(self.betas[0]), float(self.betas[1]))
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        check_repr(self.action_repr)
+        for name in ("max_steps", "batch_size", "val_every", "val_batches", "checkpoint_every", "log_every",
+                     "obs_horizon", "action_horizon", "n_action_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        for name in ("warmup_steps", "num_workers"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {v!r}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.down_sample_steps is not None and self.down_sample_steps < 1:
+            raise ValueError(f"down_sample_steps must be >= 1 or None, got {self.down_sample_steps}")
+        if self.policy_hz <= 0:
+            raise ValueError(f"policy_hz must be > 0, got {self.policy_hz}")
+        known = {f.name for f in dataclasses.fields(PolicyConfig)}
+        fixed = {"action_dim", "lowdim_dim", "n_cameras", "n_robots", "action_repr", "obs_horizon",
+                 "action_horizon", "n_action_steps", "image_size"}
+        bad = sorted(set(self.policy_overrides) - (known - fixed))
+        if bad:
+            raise ValueError(
+                f"policy_overrides has field(s) {bad} that are not PolicyConfig fields or come from the dataset "
+                f"and this config; allowed: {sorted(known - fixed)}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["betas"] = list(self.betas)
+        d["policy_overrides"] = json.loads(json.dumps(self.policy_overrides))
+        return d
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` did. ``loss_history``: (step, mean training loss since the previous entry);
+    ``val_history``: one dict per validation (``step``, ``val_loss``, ``pos_mm``, ``rot_deg``,
+    ``width_mm``, ``pos_mm_exec``, ``rot_deg_exec``, ``width_mm_exec``)."""
+
+    out_dir: Path
+    step: int
+    resumed_from: int | None
+    loss_history: list[tuple[int, float]]
+    val_history: list[dict[str, float]]
+    samples_per_s: float
+    wall_s: float
+    n_train_episodes: int
+    n_val_episodes: int
+    n_train_samples: int
+    n_val_samples: int
+    policy: DiffusionPolicy  # EMA weights (raw when ema=False), eval mode
+    model: DiffusionPolicy  # raw trained weights
+
+    @property
+    def final_loss(self) -> float:
+        return self.loss_history[-1][1] if self.loss_history else float("nan")
+
+    @property
+    def val(self) -> dict[str, float] | None:
+        return self.val_history[-1] if self.val_history else None
+
+
+M = TypeVar("M", bound=nn.Module)
+
+
+class EMA(Generic[M]):
+    """Exponential moving average of a model's weights (Diffusion Policy's ``EMAModel``): the ``n``-th
+    update (from 0) has ``decay = 1 - n ** -power`` clamped to [0, max_decay], 0 for the first two."""
+
+    def __init__(self, model: M, power: float = 0.75, max_decay: float = 0.9999) -> None:
+        import copy
+
+        self.model: M = copy.deepcopy(model).eval().requires_grad_(False)
+        self.power = power
+        self.max_decay = max_decay
+        self.step = 0
+
+    def decay(self) -> float:
+        """Decay of the next update; ``step`` updates done so far (0 and 1: plain copies)."""
+        k = self.step - 1
+        if k <= 0:
+            return 0.0
+        return float(min(self.max_decay, max(0.0, 1.0 - (1.0 + k) ** -self.power)))
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        d = self.decay()
+        self.step += 1
+        for ema_p, p in zip(self.model.parameters(), model.parameters(), strict=True):
+            if p.requires_grad:
+                ema_p.mul_(d).add_(p.detach(), alpha=1.0 - d)
+            else:
+                ema_p.copy_(p)
+        for ema_b, b in zip(self.model.buffers(), model.buffers(), strict=True):
+            ema_b.copy_(b)
+
+
+class _ResumableSampler(DistributedSampler[int]):
+    """DistributedSampler that can start ``skip`` samples into its epoch (for resuming mid-epoch)."""
+
+    skip = 0
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(list(super().__iter__())[self.skip :])
+
+    def __len__(self) -> int:
+        return self.num_samples - self.skip
+
+
+@dataclass
+class _Dist:
+    rank: int
+    world: int
+    local_rank: int
+    initialized_here: bool
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_distributed(device_hint: str | None) -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist(0, 1, 0, False)
+    here = False
+    if not dist.is_initialized():
+        cuda = torch.cuda.is_available() and (device_hint is None or device_hint.startswith("cuda"))
+        dist.init_process_group("nccl" if cuda else "gloo")
+        here = True
+    return _Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")), here)
+
+
+def _device(cfg: TrainConfig, d: _Dist) -> torch.device:
+    if cfg.device is not None:
+        dev = torch.device(cfg.device)
+        if dev.type == "cuda" and dev.index is None and d.world > 1:
+            dev = torch.device("cuda", d.local_rank)
+        return dev
+    return torch.device("cuda", d.local_rank) if torch.cuda.is_available() else torch.device("cpu")
+
+
+def _step_generator(seed: int, stream: int, step: int, device: torch.device) -> torch.Generator:
+    """The noise / augmentation generator of one step: a function of (seed, stream, step) only;
+    stream 0 is validation, 1 + rank each training process."""
+    s = int(np.random.SeedSequence([seed, stream, step]).generate_state(1, dtype=np.uint64)[0])
+    return torch.Generator(device=device).manual_seed(s)
+
+
+def relative_equivalent(action: Tensor, action_repr: str, n_robots: int) -> Tensor:
+    """Actions (B, Ta, 10 * n_robots) in ``action_repr`` -> the same motion as relative actions up to a
+    rigid change of frame (poses integrated from an identity current pose), so position-error norms
+    and rotation-error angles are those of the relative TCP trajectory."""
+    if check_repr(action_repr) == "relative":
+        return action
+    out = []
+    for a in action.detach().cpu().double().numpy():
+        poses, widths = actions_to_poses(a, np.tile(np.eye(4), (n_robots, 1, 1)), check_repr(action_repr))
+        out.append(np.concatenate([np.concatenate([mat_to_pose9d(poses[i]), widths[i][:, None]], -1)
+                                   for i in range(n_robots)], -1))
+    return torch.from_numpy(np.stack(out)).to(action.dtype)
+
+
+# ---------------------------------------------------------------------------------------------- state I/O
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, Tensor], list[dict[str, Any]]]:
+    sd = opt.state_dict()
+    tensors = {f"optim.{i}.{k}": v for i, st in sd["state"].items() for k, v in st.items() if isinstance(v, Tensor)}
+    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in sd["param_groups"]]
+    return tensors, groups
+
+
+def _optimizer_state(tensors: dict[str, Tensor], groups: list[dict[str, Any]]) -> dict[str, Any]:
+    state: dict[int, dict[str, Tensor]] = {}
+    for name, t in tensors.items():
+        if name.startswith("optim."):
+            _, i, k = name.split(".", 2)
+            state.setdefault(int(i), {})[k] = t
+    for g in groups:
+        if "betas" in g:
+            g["betas"] = tuple(g["betas"])
+    return {"state": state, "param_groups": groups}
+
+
+def _rng_tensors() -> tuple[dict[str, Tensor], dict[str, Any]]:
+    tensors = {"rng.torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"rng.cuda.{i}"] = s
+    np_state = cast(tuple[Any, ...], np.random.get_state(legacy=True))
+    tensors["rng.numpy"] = torch.from_numpy(np.asarray(np_state[1], dtype=np.int64))
+    meta = {"numpy": [np_state[0], int(np_state[2]), int(np_state[3]), float(np_state[4])],
+            "python": json.loads(json.dumps(random.getstate()))}
+    return tensors, meta
+
+
+def _restore_rng(tensors: dict[str, Tensor], meta: dict[str, Any]) -> None:
+    torch.set_rng_state(tensors["rng.torch"])
+    if torch.cuda.is_available():
+        states = [tensors[f"rng.cuda.{i}"] for i in range(torch.cuda.device_count()) if f"rng.cuda.{i}" in tensors]
+        if len(states) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(states)
+    kind, pos, has_gauss, cached = meta["numpy"]
+    np.random.set_state((kind, tensors["rng.numpy"].numpy().astype(np.uint32), pos, has_gauss, cached))
+    v, internal, gauss = meta["python"]
+    random.setstate((v, tuple(internal), gauss))
+
+
+@dataclass
+class _Loaded:
+    step: int
+    meta: dict[str, Any]
+    tensors: dict[str, Tensor]
+
+
+def _load_state(out_dir: Path) -> _Loaded | None:
+    path = out_dir / STATE_FILE
+    if not path.is_file():
+        return None
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        raw_meta = f.metadata() or {}
+    if raw_meta.get("format") != _STATE_FORMAT:
+        raise ValueError(f"{path}: format {raw_meta.get('format')!r}, expected {_STATE_FORMAT!r}")
+    meta = json.loads(raw_meta["state"])
+    return _Loaded(int(meta["step"]), meta, load_bytes(path.read_bytes()))
+
+
+def _prefixed(tensors: dict[str, Tensor], prefix: str) -> dict[str, Tensor]:
+    return {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+
+# ---------------------------------------------------------------------------------------------- training
+
+
+def _data_config(cfg: TrainConfig, dataset_dir: Path) -> tuple[PolicyDataConfig, PolicyDataset]:
+    probe = PolicyDataset(dataset_dir, PolicyDataConfig(cfg.obs_horizon, cfg.action_horizon, 1, cfg.action_repr))  # type: ignore[arg-type]
+    ds = cfg.down_sample_steps
+    if ds is None:
+        ds = max(1, round(probe.fps / cfg.policy_hz)) if probe.fps else 1
+    data_cfg = PolicyDataConfig(cfg.obs_horizon, cfg.action_horizon, ds, cfg.action_repr)  # type: ignore[arg-type]
+    return data_cfg, probe
+
+
+@torch.no_grad()
+def _validate(policy: DiffusionPolicy, loader: DataLoader[dict[str, Tensor]], cfg: TrainConfig, step: int) -> dict[str, float]:
+    policy.eval()
+    c = policy.config
+    dev = policy.device
+    losses: list[float] = []
+    sums: dict[str, float] = {}
+    n = 0
+    for i, batch in enumerate(loader):
+        if i >= cfg.val_batches:
+            break
+        gen = _step_generator(cfg.seed, 0, i, dev)  # the same noise at every validation
+        losses.append(float(policy.compute_loss(batch, gen)))
+        pred = policy.predict_action({"images": batch["images"], "lowdim": batch["lowdim"]}, generator=gen).cpu()
+        gt = batch["action"].float()
+        p_rel = relative_equivalent(pred, c.action_repr, c.n_robots)
+        g_rel = relative_equivalent(gt, c.action_repr, c.n_robots)
+        b = len(gt)
+        k = c.n_action_steps
+        for suffix, sl in (("", slice(None)), ("_exec", slice(0, k))):
+            errs = action_errors(p_rel[:, sl], g_rel[:, sl], c.n_robots)
+            for name, v in errs.items():
+                sums[name + suffix] = sums.get(name + suffix, 0.0) + float(v) * b
+        n += b
+    out = {"step": float(step), "val_loss": float(np.mean(losses)) if losses else float("nan")}
+    out.update({k: v / max(n, 1) for k, v in sums.items()})
+    return out
+
+
+def train(
+    dataset_dir: str | Path,
+    out_dir: str | Path,
+    config: TrainConfig | None = None,
+    progress: bool = True,
+    *,
+    on_step: Callable[[int, float], None] | None = None,
+) -> TrainResult:
+    """Train (or resume training) a policy on ``dataset_dir``, writing checkpoints to ``out_dir``.
+
+    ``on_step(step, loss)`` is called after every optimizer step (and after that step's checkpoint);
+    an exception it raises stops training there, as a kill would.
+    """
+    cfg = config or TrainConfig()
+    dataset_dir, out = Path(dataset_dir), Path(out_dir)
+    d = _init_distributed(cfg.device)
+    try:
+        return _train(dataset_dir, out, cfg, progress, on_step, d)
+    finally:
+        if d.initialized_here:
+            dist.destroy_process_group()
+
+
+def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
+           on_step: Callable[[int, float], None] | None, d: _Dist) -> TrainResult:
+    t_start = time.perf_counter()
+    device = _device(cfg, d)
+    data_cfg, probe = _data_config(cfg, dataset_dir)
+    train_eps, val_eps = split_episodes(probe.n_episodes, cfg.val_fraction, cfg.seed)
+    train_ds = PolicyDataset(dataset_dir, data_cfg, train_eps)
+    val_ds = PolicyDataset(dataset_dir, data_cfg, val_eps) if val_eps else None
+    if len(train_ds) == 0:
+        raise ValueError(f"{dataset_dir}: no training samples in episodes {train_eps}")
+    h, w = train_ds.image_hw
+    policy_cfg = policy_config(
+        cfg.preset, train_ds.action_dim, train_ds.obs_dim, n_cameras=len(train_ds.camera_keys),
+        n_robots=train_ds.n_robots, action_repr=cfg.action_repr, obs_horizon=cfg.obs_horizon,
+        action_horizon=cfg.action_horizon, n_action_steps=cfg.n_action_steps, image_size=h,
+        **cfg.policy_overrides,
+    )
+
+    loaded = _load_state(out)
+    if loaded is not None:
+        saved_policy = PolicyConfig.from_dict(loaded.meta["policy"])
+        if saved_policy.to_dict() != policy_cfg.to_dict():
+            raise ValueError(
+                f"{out / STATE_FILE} was trained with another policy config; use a new out_dir or the same "
+                f"settings (saved {saved_policy.to_dict()}, now {policy_cfg.to_dict()})"
+            )
+        normalizer = Normalizer.from_state_dict(_prefixed(loaded.tensors, "normalizer."))
+    else:
+        normalizer = dataset_stats_for_normalizer(train_ds)
+
+    torch.manual_seed(cfg.seed)
+    model = DiffusionPolicy(policy_cfg, normalizer).to(device)
+    ema: EMA[DiffusionPolicy] | None = EMA(model, cfg.ema_power, cfg.ema_max_decay) if cfg.ema else None
+    opt = torch.optim.AdamW(model.param_groups(cfg.lr, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas, eps=cfg.eps,
+                            weight_decay=cfg.weight_decay)
+    sched = get_scheduler(cfg.lr_schedule, opt, num_warmup_steps=min(cfg.warmup_steps, cfg.max_steps),
+                          num_training_steps=cfg.max_steps)
+    step = 0
+    loss_history: list[tuple[int, float]] = []
+    val_history: list[dict[str, float]] = []
+    if loaded is not None:
+        model.load_state_dict(_prefixed(loaded.tensors, "model."))
+        if ema is not None:
+            ema_state = _prefixed(loaded.tensors, "ema.")
+            ema.model.load_state_dict(ema_state if ema_state else model.state_dict())
+            ema.step = int(loaded.meta.get("ema_step", loaded.step))
+        opt.load_state_dict(_optimizer_state(_prefixed(loaded.tensors, ""), loaded.meta["optimizer_groups"]))
+        sched.load_state_dict(loaded.meta["scheduler"])
+        _restore_rng(loaded.tensors, loaded.meta["rng"])
+        step = loaded.step
+        loss_history = [(int(s), float(v)) for s, v in loaded.meta.get("loss_history", [])]
+        val_history = list(loaded.meta.get("val_history", []))
+    resumed_from = step if loaded is not None else None
+
+    ddp: nn.Module = model
+    if d.world > 1:
+        ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    sampler = _ResumableSampler(train_ds, num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed,
+                                drop_last=True)
+    per_rank = sampler.num_samples
+    batch_size = cfg.batch_size
+    if per_rank < batch_size:
+        warnings.warn(f"batch_size {batch_size} > {per_rank} training samples per process; using {per_rank}",
+                      stacklevel=2)
+        batch_size = per_rank
+    steps_per_epoch = per_rank // batch_size
+    pin = device.type == "cuda"
+    loader = DataLoader(train_ds, batch_size=batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                        drop_last=True, pin_memory=pin, persistent_workers=False,
+                        generator=torch.Generator().manual_seed(cfg.seed))
+    val_loader = None
+    if val_ds is not None and len(val_ds) > 0 and d.main:
+        val_loader = DataLoader(val_ds, batch_size=batch_size, shuffle=False, num_workers=cfg.num_workers,
+                                pin_memory=pin)
+    amp = cfg.mixed_precision and device.type == "cuda"
+
+    data_doc = {
+        "obs_horizon": data_cfg.obs_horizon, "action_horizon": data_cfg.action_horizon,
+        "down_sample_steps": data_cfg.down_sample_steps, "action_repr": data_cfg.action_repr,
+        "camera_keys": list(train_ds.camera_keys), "include_wrt_start": data_cfg.include_wrt_start,
+        "action_padding": data_cfg.action_padding, "image_hw": [h, w], "fps": train_ds.fps,
+        "dataset": str(dataset_dir), "train_episodes": train_eps, "val_episodes": val_eps,
+    }
+
+    def save(at: int) -> None:
+        if not d.main:
+            return
+        opt_tensors, groups = _optimizer_tensors(opt)
+        rng_tensors, rng_meta = _rng_tensors()
+        tensors: dict[str, Tensor] = {f"model.{k}": v for k, v in model.state_dict().items()}
+        if ema is not None:
+            tensors.update({f"ema.{k}": v for k, v in ema.model.state_dict().items()})
+        tensors.update({f"normalizer.{k}": v for k, v in normalizer.state_dict().items()})
+        tensors.update(opt_tensors)
+        tensors.update(rng_tensors)
+        meta = {
+            "step": at, "ema_step": ema.step if ema is not None else 0, "policy": policy_cfg.to_dict(),
+            "train": cfg.to_dict(), "data": data_doc, "optimizer_groups": groups,
+            "scheduler": sched.state_dict(), "rng": rng_meta, "loss_history": loss_history,
+            "val_history": val_history,
+        }
+        save_tensors(out / STATE_FILE, tensors, {"format": _STATE_FORMAT, "state": json.dumps(meta)})
+        final = ema.model if ema is not None else model
+        save_checkpoint(out, final, normalizer, policy_cfg, step=at,
+                        extra={"data": data_doc, "train": cfg.to_dict(),
+                               "val": val_history[-1] if val_history else None})
+
+    def validate(at: int) -> None:
+        if val_loader is not None:
+            target = ema.model if ema is not None else model
+            was_training = target.training
+            val_history.append(_validate(target, val_loader, cfg, at))
+            target.train(was_training)
+        if d.world > 1:
+            dist.barrier()
+
+    out.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(total=cfg.max_steps, initial=step, disable=not (progress and d.main), desc="train", unit="step",
+               dynamic_ncols=True)
+    model.train()
+    window: list[float] = []
+    n_samples, t_loop = 0, time.perf_counter()
+    try:
+        while step < cfg.max_steps:
+            epoch, within = divmod(step, steps_per_epoch)
+            sampler.set_epoch(epoch)
+            sampler.skip = within * batch_size
+            for batch in loader:
+                gen = _step_generator(cfg.seed, 1 + d.rank, step, device)
+                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+                with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
+                    loss = ddp(batch, generator=gen)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sched.step()
+                if ema is not None:
+                    ema.update(model)
+                step += 1
+                n_samples += batch_size * d.world
+                lv = float(loss.detach())
+                if not math.isfinite(lv):
+                    raise FloatingPointError(f"training loss is {lv} at step {step}")
+                window.append(lv)
+                if step % cfg.log_every == 0 or step == cfg.max_steps:
+                    loss_history.append((step, float(np.mean(window))))
+                    window = []
+                bar.update(1)
+                bar.set_postfix(loss=f"{lv:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
+                if step % cfg.val_every == 0 or step == cfg.max_steps:
+                    validate(step)
+                    if d.main and val_history:
+                        v = val_history[-1]
+                        bar.write(f"step {step}: val loss {v['val_loss']:.4f}, action error "
+                                  f"{v.get('pos_mm', float('nan')):.1f} mm, {v.get('rot_deg', float('nan')):.2f} deg, "
+                                  f"width {v.get('width_mm', float('nan')):.1f} mm")
+                if step % cfg.checkpoint_every == 0 or step == cfg.max_steps:
+                    save(step)
+                if on_step is not None:
+                    on_step(step, lv)
+                if step >= cfg.max_steps:
+                    break
+    finally:
+        bar.close()
+    loop_s = time.perf_counter() - t_loop
+    final = ema.model if ema is not None else model
+    if not (out / MODEL_FILE).is_file() or not (out / CONFIG_FILE).is_file():
+        save(step)  # resumed at max_steps: nothing ran, make sure the checkpoint is there
+    return TrainResult(
+        out_dir=out, step=step, resumed_from=resumed_from, loss_history=loss_history, val_history=val_history,
+        samples_per_s=n_samples / loop_s if loop_s > 0 and n_samples else 0.0,
+        wall_s=time.perf_counter() - t_start, n_train_episodes=len(train_eps), n_val_episodes=len(val_eps),
+        n_train_samples=len(train_ds), n_val_samples=len(val_ds) if val_ds is not None else 0,
+        policy=final.eval(), model=model,
+    )
+
