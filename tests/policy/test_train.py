@@ -207,3 +207,24 @@ def test_config_messages() -> None:
         TrainConfig(policy_overrides={"action_dim": 3})
     with pytest.raises(ValueError, match="max_steps must be an int >= 1, got 0"):
         TrainConfig(max_steps=0)
+
+
+def test_umi_train_command(single: Path, tmp_path: Path) -> None:
+    import typer
+    from typer.testing import CliRunner
+
+    from umi_ops.policy.cli import train_command
+
+    app = typer.Typer()
+    app.command("train")(train_command)
+    app.command("noop")(lambda: None)  # a group, so that "train" is a subcommand as under umi
+    args = ["train", "--dataset", str(single), "--out", str(tmp_path / "run"), "--max-steps", "2",
+            "--batch-size", "4", "--action-repr", "delta", "--action-horizon", "8", "--n-action-steps", "4",
+            "--val-every", "2", "--warmup-steps", "1", "--no-progress"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "trained 2 steps" in res.output and "validation (1 held-out episodes)" in res.output
+    doc = json.loads((tmp_path / "run" / CONFIG_FILE).read_text())
+    assert doc["policy"]["unet_channels"] == [64, 128, 256] and doc["data"]["action_repr"] == "delta"
+    bad = CliRunner().invoke(app, [*args[:5], "--preset", "huge"])
+    assert bad.exit_code == 2 and "preset must be one of" in bad.output

@@ -1,0 +1,68 @@
+"""``umi train``: train a Diffusion Policy on an exported training dataset (register with
+``app.command("train")(train_command)``). Works under ``torchrun`` too (one process per GPU/CPU rank)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+__all__ = ["train_command"]
+
+
+def train_command(
+    dataset: Annotated[Path, typer.Option("--dataset", help="Training dataset folder (with replay_buffer.zarr).")],
+    out: Annotated[Path, typer.Option("--out", help="Checkpoint folder; an existing run there is resumed.")],
+    preset: Annotated[str, typer.Option(help="Model size: small or paper (ResNet-18, U-Net 256/512/1024).")] = "small",
+    max_steps: Annotated[int | None, typer.Option(help="Optimizer steps (default 2000).")] = None,
+    action_repr: Annotated[str, typer.Option(help="Action representation: relative, delta or absolute.")] = "relative",
+    batch_size: Annotated[int, typer.Option(help="Samples per step and process.")] = 64,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate (pretrained encoders train at 0.1x).")] = 3e-4,
+    warmup_steps: Annotated[int, typer.Option(help="Linear warm-up steps before the cosine decay.")] = 500,
+    val_every: Annotated[int, typer.Option(help="Validate on the held-out episodes every N steps.")] = 500,
+    checkpoint_every: Annotated[int, typer.Option(help="Write the checkpoint every N steps.")] = 500,
+    val_fraction: Annotated[float, typer.Option(help="Fraction of the episodes held out for validation.")] = 0.1,
+    action_horizon: Annotated[int, typer.Option(help="Predicted action steps Ta.")] = 16,
+    n_action_steps: Annotated[int, typer.Option(help="Executed action steps of each prediction.")] = 8,
+    obs_horizon: Annotated[int, typer.Option(help="Observation steps To (images and proprioception).")] = 2,
+    encoder: Annotated[str | None, typer.Option(help="Image encoder: resnet18_gn or clip_vit_b16.")] = None,
+    encoder_weights: Annotated[
+        Path | None, typer.Option(help="Local .safetensors of pretrained encoder weights (nothing is downloaded).")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the model, the split, the batches and the noise.")] = 42,
+    num_workers: Annotated[int, typer.Option(help="DataLoader worker processes.")] = 0,
+    device: Annotated[str | None, typer.Option(help="cpu, cuda or cuda:N (default: cuda when available).")] = None,
+    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
+) -> None:
+    """Train a Diffusion Policy; writes model.safetensors, config.json and train_state.safetensors to --out."""
+    from umi_ops.policy.train import TrainConfig, train
+
+    overrides: dict[str, object] = {}
+    if encoder is not None:
+        overrides["encoder"] = encoder
+    if encoder_weights is not None:
+        overrides["encoder_weights"] = str(encoder_weights)
+    try:
+        cfg = TrainConfig(
+            preset=preset, action_repr=action_repr, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps,
+            val_every=val_every, checkpoint_every=checkpoint_every, val_fraction=val_fraction,
+            action_horizon=action_horizon, n_action_steps=n_action_steps, obs_horizon=obs_horizon, seed=seed,
+            num_workers=num_workers, device=device, policy_overrides=overrides,
+            max_steps=max_steps if max_steps is not None else TrainConfig.max_steps,
+        )
+        res = train(dataset, out, cfg, progress=progress)
+    except (ValueError, FileNotFoundError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
+    resumed = f" (resumed from step {res.resumed_from})" if res.resumed_from is not None else ""
+    typer.echo(f"trained {res.step} steps{resumed} in {res.wall_s:.0f} s, {res.samples_per_s:.1f} samples/s; "
+               f"final loss {res.final_loss:.4f}; checkpoint {res.out_dir}")
+    if res.val is not None:
+        v = res.val
+        typer.echo(f"validation ({res.n_val_episodes} held-out episodes): loss {v['val_loss']:.4f}, action error "
+                   f"{v['pos_mm']:.1f} mm, {v['rot_deg']:.2f} deg, width {v['width_mm']:.1f} mm "
+                   f"(executed {v['pos_mm_exec']:.1f} mm, {v['rot_deg_exec']:.2f} deg)")
