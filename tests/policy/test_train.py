@@ -87,7 +87,8 @@ def test_few_steps_write_a_loadable_checkpoint(single: Path, bimanual: Path, tmp
     assert [s for s, _ in res.loss_history] == [1, 2, 3] and all(np.isfinite(v) for _, v in res.loss_history)
     val = res.val
     assert val is not None and val["step"] == 3
-    for key in ("val_loss", "pos_mm", "rot_deg", "width_mm", "pos_mm_exec", "rot_deg_exec", "width_mm_exec"):
+    for key in ("val_loss", "pos_mm", "rot_deg", "width_mm", "pos_mm_exec", "rot_deg_exec", "width_mm_exec",
+                "pos_mm_spread", "rot_deg_spread", "width_mm_spread"):
         assert np.isfinite(val[key]) and val[key] >= 0, key
     names = sorted(p.name for p in (tmp_path / "run").iterdir())
     assert names == [CONFIG_FILE, MODEL_FILE, STATE_FILE]

@@ -65,4 +65,5 @@ def train_command(
         v = res.val
         typer.echo(f"validation ({res.n_val_episodes} held-out episodes): loss {v['val_loss']:.4f}, action error "
                    f"{v['pos_mm']:.1f} mm, {v['rot_deg']:.2f} deg, width {v['width_mm']:.1f} mm "
-                   f"(executed {v['pos_mm_exec']:.1f} mm, {v['rot_deg_exec']:.2f} deg)")
+                   f"(executed {v['pos_mm_exec']:.1f} mm, {v['rot_deg_exec']:.2f} deg; the demonstrations' spread "
+                   f"about their mean action: {v['pos_mm_spread']:.1f} mm, {v['rot_deg_spread']:.2f} deg)")

@@ -20,7 +20,8 @@ per-step noise generator a function of ``seed``, rank and step).
 Validation (every ``val_every`` steps, on the EMA model in eval mode, fixed noise): the diffusion
 loss, and the error of DDIM-predicted actions against the demonstrated ones, in the relative TCP
 frame whatever the action representation: ``pos_mm``, ``rot_deg``, ``width_mm`` over the whole
-horizon and ``*_exec`` over the ``n_action_steps`` executed.
+horizon and ``*_exec`` over the ``n_action_steps`` executed; ``*_spread`` is the same error of the
+training samples' mean action sequence, the spread of the demonstrations a policy must beat.
 
 With ``torchrun`` (``WORLD_SIZE > 1``) every process trains on its shard (``DistributedSampler``)
 of a ``DistributedDataParallel`` model (gloo on CPU, nccl on CUDA); only rank 0 validates and
@@ -144,7 +145,7 @@ class TrainConfig:
 class TrainResult:
     """What :func:`train` did. ``loss_history``: (step, mean training loss since the previous entry);
     ``val_history``: one dict per validation (``step``, ``val_loss``, ``pos_mm``, ``rot_deg``,
-    ``width_mm``, ``pos_mm_exec``, ``rot_deg_exec``, ``width_mm_exec``)."""
+    ``width_mm``, ``*_exec`` over the executed steps, ``*_spread`` of the mean training action)."""
 
     out_dir: Path
     step: int
@@ -353,8 +354,20 @@ def _data_config(cfg: TrainConfig, dataset_dir: Path) -> tuple[PolicyDataConfig,
     return data_cfg, probe
 
 
+def _mean_action(ds: PolicyDataset) -> Tensor:
+    """The training samples' mean action sequence (Ta, action_dim): the reference for the ``*_spread`` errors."""
+    total, n = None, 0
+    for b in ds.iter_lowdim():
+        a = b["action"].astype(np.float64)
+        total = a.sum(0) if total is None else total + a.sum(0)
+        n += len(a)
+    assert total is not None
+    return torch.from_numpy(total / max(n, 1)).float()
+
+
 @torch.no_grad()
-def _validate(policy: DiffusionPolicy, loader: DataLoader[dict[str, Tensor]], cfg: TrainConfig, step: int) -> dict[str, float]:
+def _validate(policy: DiffusionPolicy, loader: DataLoader[dict[str, Tensor]], cfg: TrainConfig, step: int,
+              mean_action: Tensor) -> dict[str, float]:
     policy.eval()
     c = policy.config
     dev = policy.device
@@ -372,8 +385,9 @@ def _validate(policy: DiffusionPolicy, loader: DataLoader[dict[str, Tensor]], cf
         g_rel = relative_equivalent(gt, c.action_repr, c.n_robots)
         b = len(gt)
         k = c.n_action_steps
-        for suffix, sl in (("", slice(None)), ("_exec", slice(0, k))):
-            errs = action_errors(p_rel[:, sl], g_rel[:, sl], c.n_robots)
+        m_rel = relative_equivalent(mean_action.expand_as(gt), c.action_repr, c.n_robots)
+        for suffix, sl, src in (("", slice(None), p_rel), ("_exec", slice(0, k), p_rel), ("_spread", slice(None), m_rel)):
+            errs = action_errors(src[:, sl], g_rel[:, sl], c.n_robots)
             for name, v in errs.items():
                 sums[name + suffix] = sums.get(name + suffix, 0.0) + float(v) * b
         n += b
@@ -513,11 +527,16 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
                         extra={"data": data_doc, "train": cfg.to_dict(),
                                "val": val_history[-1] if val_history else None})
 
+    mean_action: Tensor | None = None
+
     def validate(at: int) -> None:
+        nonlocal mean_action
         if val_loader is not None:
             target = ema.model if ema is not None else model
             was_training = target.training
-            val_history.append(_validate(target, val_loader, cfg, at))
+            if mean_action is None:
+                mean_action = _mean_action(train_ds)
+            val_history.append(_validate(target, val_loader, cfg, at, mean_action))
             target.train(was_training)
         if d.world > 1:
             dist.barrier()
@@ -557,11 +576,11 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
                 bar.set_postfix(loss=f"{lv:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
                 if step % cfg.val_every == 0 or step == cfg.max_steps:
                     validate(step)
-                    if d.main and val_history:
+                    if d.main and val_history and progress:
                         v = val_history[-1]
-                        bar.write(f"step {step}: val loss {v['val_loss']:.4f}, action error "
-                                  f"{v.get('pos_mm', float('nan')):.1f} mm, {v.get('rot_deg', float('nan')):.2f} deg, "
-                                  f"width {v.get('width_mm', float('nan')):.1f} mm")
+                        bar.write(f"step {step}: val loss {v['val_loss']:.4f}, action error {v['pos_mm']:.1f} mm, "
+                                  f"{v['rot_deg']:.2f} deg, width {v['width_mm']:.1f} mm (mean-action reference "
+                                  f"{v['pos_mm_spread']:.1f} mm, {v['rot_deg_spread']:.2f} deg)")
                 if step % cfg.checkpoint_every == 0 or step == cfg.max_steps:
                     save(step)
                 if on_step is not None:
