@@ -11,17 +11,18 @@ from pipelines.assets.episodes import filtered_episodes
 from pipelines.assets.ingest import raw_videos, video_timestamps
 from pipelines.assets.markers import gripper_calibration, tag_detections
 from pipelines.assets.slam import camera_calibration, localized_trajectories, scene_map
+from pipelines.assets.training import trained_checkpoint
 from pipelines.checks import CHECKS
 from pipelines.io import ParquetIOManager
-from pipelines.jobs import catalog_job, dataset_job, scene_job
+from pipelines.jobs import catalog_job, dataset_job, scene_job, training_job
 from pipelines.resources import UmiData
 from pipelines.sensors import catalog_after_scene_run, dataset_automation, scene_folder_sensor
 
 defs = Definitions(
     assets=[raw_videos, video_timestamps, tag_detections, gripper_calibration, camera_calibration, scene_map,
-            localized_trajectories, filtered_episodes, episode_catalog, training_dataset],
+            localized_trajectories, filtered_episodes, episode_catalog, training_dataset, trained_checkpoint],
     asset_checks=CHECKS,
-    jobs=[scene_job, catalog_job, dataset_job],
+    jobs=[scene_job, catalog_job, dataset_job, training_job],
     sensors=[scene_folder_sensor, catalog_after_scene_run, dataset_automation],
     resources={"umi": UmiData(), "parquet_io": ParquetIOManager()},
 )

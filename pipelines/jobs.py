@@ -14,3 +14,7 @@ dataset_job = define_asset_job(
     "dataset_job", selection=AssetSelection.groups("dataset"),
     description="Build the training dataset (zarr + LeRobot) from the catalog's selected episodes.",
 )
+training_job = define_asset_job(
+    "training_job", selection=AssetSelection.groups("training"),
+    description="Train (or resume) the Diffusion Policy on the training dataset (never automatic).",
+)

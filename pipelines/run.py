@@ -53,14 +53,19 @@ def materialize_scene(scene: str, instance: DagsterInstance) -> SceneRun:
     return run
 
 
-def materialize_dataset(instance: DagsterInstance, config: dict[str, object]) -> SceneRun:
-    """Run ``dataset_job`` (the ``training_dataset`` asset) with ``config`` (its DatasetConfig fields)."""
+def materialize_asset_job(instance: DagsterInstance, job: str, asset: str, config: dict[str, object]) -> SceneRun:
+    """Run the unpartitioned ``job`` whose asset ``asset`` takes ``config`` (its Config fields)."""
     from pipelines.definitions import defs
 
-    result = defs.resolve_job_def("dataset_job").execute_in_process(
-        instance=instance, raise_on_error=False, run_config={"ops": {"training_dataset": {"config": config}}}
+    result = defs.resolve_job_def(job).execute_in_process(
+        instance=instance, raise_on_error=False, run_config={"ops": {asset: {"config": config}}}
     )
     failed = [e.step_key or "?" for e in result.all_events if e.is_step_failure]
     errors = [str(e.event_specific_data.error.message) for e in result.all_events  # type: ignore[union-attr]
               if e.is_step_failure and e.event_specific_data is not None]
-    return SceneRun("training_dataset", result.success, result.run_id, failed + errors)
+    return SceneRun(asset, result.success, result.run_id, failed + errors)
+
+
+def materialize_dataset(instance: DagsterInstance, config: dict[str, object]) -> SceneRun:
+    """Run ``dataset_job`` (the ``training_dataset`` asset) with ``config`` (its DatasetConfig fields)."""
+    return materialize_asset_job(instance, "dataset_job", "training_dataset", config)

@@ -151,10 +151,12 @@ def synth_calibration(
 
 def _register() -> None:
     from umi_ops.gopro.cli import main as gopro_main
+    from umi_ops.policy.cli import train_command
     from umi_ops.sim.cli import main as synth_main
 
     app.command("synth")(synth_main)
     app.command("gopro", help="Show what a GoPro MP4 (or .raw/.gpmf payload file) holds; export its IMU.")(gopro_main)
+    app.command("train")(train_command)
 
 
 _register()

@@ -78,6 +78,7 @@ def test_umi_run_scene_then_sql(fault_root: Path) -> None:
     d = runner.invoke(app, ["dataset", "--where", "feasible_ur5e"])
     assert d.exit_code == 0, d.output
     _check_dataset(data_root)
+    _check_training(data_root)
 
 
 def _check_planted_faults(data_root: Path) -> None:
@@ -220,3 +221,25 @@ def test_bimanual_demo_whose_pair_is_missing_is_rejected_with_the_file(
     assert vids == f"first/{demos[0].rsplit('.', 1)[0]}"
     assert not valid and n_steps == 0 and demos[0] in str(reason)
     assert "no overlapping video from the other camera" in str(reason)
+
+
+def _check_training(data_root: Path) -> None:
+    """trained_checkpoint through Dagster: a few steps on the dataset, a loadable checkpoint, a picture."""
+    import torch
+
+    from pipelines.run import instance_for, materialize_asset_job
+    from umi_ops.policy.checkpoint import load_policy
+    from umi_ops.policy.data import PolicyDataset
+
+    run = materialize_asset_job(instance_for(data_root), "training_job", "trained_checkpoint",
+                                {"name": "tiny", "max_steps": 2, "batch_size": 2, "val_fraction": 0.34})
+    assert run.success, run.failed_steps
+    ckpt = data_root / "checkpoints" / "tiny"
+    assert (ckpt / "model.safetensors").exists() and (ckpt / "config.json").exists()
+    policy = load_policy(ckpt)
+    sample = PolicyDataset(data_root / "artifacts" / "training_dataset" / "default")[0]
+    obs = {"images": sample["images"][None], "lowdim": sample["lowdim"][None]}
+    a = policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    b = policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    assert a.shape == (1, 16, 10) and torch.equal(a, b) and torch.isfinite(a).all()
+    assert (data_root / "artifacts" / "pictures" / "checkpoint_tiny.png").stat().st_size > 5_000

@@ -17,8 +17,6 @@ predictions to the saved model's.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -27,6 +25,7 @@ import torch
 from safetensors.torch import load as load_bytes
 from safetensors.torch import save as save_bytes
 
+from umi_ops.artifacts import write_bytes_atomic
 from umi_ops.policy.model import DiffusionPolicy, PolicyConfig
 from umi_ops.policy.normalizer import Normalizer
 
@@ -50,18 +49,8 @@ _NORM_PREFIX = "normalizer."
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    write_bytes_atomic(Path(path), data)
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:

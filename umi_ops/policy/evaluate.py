@@ -2,20 +2,20 @@
 
 The spread is the error of the best *constant* guess: the training episodes' mean action chunk
 (per horizon step: mean position and width, the rotation nearest to the mean rotation), scored on
-the validation samples with the same metrics as the policy (:func:`action_errors`: mm and degrees
-in the action's own frame, width in mm). A policy that only learned "what demonstrations do on
-average" scores the spread; one that reads its observations does better.
+the validation samples with the same metrics as the policy (``action_errors``: mm and degrees in
+the action's own frame, width in mm; the trainer reports it as ``*_spread``). A policy that only
+learned "what demonstrations do on average" scores the spread; one that reads its observations
+does better.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from umi_ops.policy.data import PolicyDataset
-from umi_ops.policy.representation import ACTION_DIM_PER_ROBOT, action_errors, mat_to_rot6d, rot6d_to_mat
+from umi_ops.policy.representation import ACTION_DIM_PER_ROBOT, mat_to_rot6d, rot6d_to_mat
 
-__all__ = ["demonstration_spread", "mean_action_chunk"]
+__all__ = ["mean_action_chunk"]
 
 
 def mean_action_chunk(dataset: PolicyDataset, batch_size: int = 4096) -> np.ndarray:
@@ -34,19 +34,3 @@ def mean_action_chunk(dataset: PolicyDataset, batch_size: int = 4096) -> np.ndar
         s = slice(r * ACTION_DIM_PER_ROBOT + 3, r * ACTION_DIM_PER_ROBOT + 9)
         mean[:, s] = mat_to_rot6d(rot6d_to_mat(mean[:, s]))
     return mean
-
-
-def demonstration_spread(train: PolicyDataset, val: PolicyDataset) -> dict[str, float]:
-    """Errors (``pos_mm``, ``rot_deg``, ``width_mm``) of the training mean action chunk on ``val``."""
-    guess = torch.from_numpy(mean_action_chunk(train))
-    sums = {"pos_mm": 0.0, "rot_deg": 0.0, "width_mm": 0.0}
-    n = 0
-    for b in val.iter_lowdim():
-        target = torch.from_numpy(b["action"].astype(np.float64))
-        err = action_errors(guess.expand_as(target), target, val.n_robots)
-        for k in sums:
-            sums[k] += float(err[k]) * len(target)
-        n += len(target)
-    if n == 0:
-        raise ValueError("the validation dataset has no samples")
-    return {k: v / n for k, v in sums.items()}

@@ -54,6 +54,7 @@ from tqdm import tqdm
 
 from umi_ops.policy.checkpoint import CONFIG_FILE, MODEL_FILE, save_checkpoint, save_tensors
 from umi_ops.policy.data import PolicyDataConfig, PolicyDataset, dataset_stats_for_normalizer, split_episodes
+from umi_ops.policy.evaluate import mean_action_chunk
 from umi_ops.policy.model import PRESETS, DiffusionPolicy, PolicyConfig, policy_config
 from umi_ops.policy.normalizer import Normalizer
 from umi_ops.policy.representation import action_errors, actions_to_poses, check_repr, mat_to_pose9d
@@ -354,15 +355,9 @@ def _data_config(cfg: TrainConfig, dataset_dir: Path) -> tuple[PolicyDataConfig,
     return data_cfg, probe
 
 
-def _mean_action(ds: PolicyDataset) -> Tensor:
+def _mean_action_tensor(ds: PolicyDataset) -> Tensor:
     """The training samples' mean action sequence (Ta, action_dim): the reference for the ``*_spread`` errors."""
-    total, n = None, 0
-    for b in ds.iter_lowdim():
-        a = b["action"].astype(np.float64)
-        total = a.sum(0) if total is None else total + a.sum(0)
-        n += len(a)
-    assert total is not None
-    return torch.from_numpy(total / max(n, 1)).float()
+    return torch.from_numpy(mean_action_chunk(ds)).float()
 
 
 @torch.no_grad()
@@ -535,7 +530,7 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
             target = ema.model if ema is not None else model
             was_training = target.training
             if mean_action is None:
-                mean_action = _mean_action(train_ds)
+                mean_action = _mean_action_tensor(train_ds)
             val_history.append(_validate(target, val_loader, cfg, at, mean_action))
             target.train(was_training)
         if d.world > 1:

@@ -1,0 +1,66 @@
+"""``trained_checkpoint``: a Diffusion Policy trained on ``training_dataset``. Not auto-materialized:
+training is a deliberate act (the UI's Materialize button, or ``umi train`` outside Dagster)."""
+
+from pathlib import Path
+
+from dagster import AssetExecutionContext, Config, Failure, MaterializeResult, MetadataValue, asset
+from pydantic import Field
+
+from pipelines.assets.dataset import training_dataset
+from pipelines.metadata import markdown_counts
+from pipelines.resources import UmiData
+
+
+class TrainingConfig(Config):  # type: ignore[misc]
+    dataset: str = Field("default", description="training_dataset folder name to train on.")
+    name: str = Field("default", description="Checkpoint folder under $UMI_DATA/checkpoints/.")
+    preset: str = Field("small", description="small, or paper (ResNet-18, U-Net 256/512/1024).")
+    max_steps: int = Field(2000, description="Optimizer steps (a re-run resumes from the last checkpoint).")
+    batch_size: int = Field(64, description="Samples per step (per process under torchrun).")
+    action_repr: str = Field("relative", description="relative (UMI), delta or absolute.")
+    val_fraction: float = Field(0.2, description="Share of the episodes held out for validation.")
+    seed: int = Field(42, description="Seed of the split, initialization and noise.")
+
+
+@asset(group_name="training", deps=[training_dataset])
+def trained_checkpoint(context: AssetExecutionContext, config: TrainingConfig, umi: UmiData) -> MaterializeResult:
+    """Train (or resume) a Diffusion Policy on the training dataset; safetensors + JSON config in
+    ``$UMI_DATA/checkpoints/<name>/``, a loss-curve picture and the validation figures as metadata."""
+    from umi_ops.policy.pictures import training_picture
+    from umi_ops.policy.train import TrainConfig, train
+
+    ds = Path(umi.path) / "artifacts" / "training_dataset" / config.dataset
+    if not (ds / "replay_buffer.zarr").exists():
+        raise Failure(description=f"{ds}: no training dataset; materialize training_dataset (or `umi dataset`) first")
+    out = Path(umi.path) / "checkpoints" / config.name
+    cfg = TrainConfig(preset=config.preset, max_steps=config.max_steps, batch_size=config.batch_size,
+                      action_repr=config.action_repr, val_fraction=config.val_fraction, seed=config.seed,
+                      val_every=max(1, min(500, config.max_steps // 4)), checkpoint_every=max(1, min(500, config.max_steps // 4)))
+    every = max(1, config.max_steps // 20)
+
+    def on_step(step: int, loss: float) -> None:
+        if step % every == 0:
+            context.log.info(f"step {step}/{config.max_steps}: loss {loss:.4f}")
+
+    try:
+        res = train(ds, out, cfg, progress=False, on_step=on_step)
+    except (ValueError, FileNotFoundError) as e:
+        raise Failure(description=f"training on {ds} failed: {e}") from None
+    last = res.val or {}
+    spread = {k: last[f"{k}_spread"] for k in ("pos_mm", "rot_deg", "width_mm") if f"{k}_spread" in last}
+    picture = training_picture(Path(umi.path) / "artifacts" / "pictures" / f"checkpoint_{config.name}.png",
+                               res.loss_history, res.val_history, spread,
+                               title=f"{config.name}: {config.preset}, {config.action_repr}, {res.step} steps")
+    rows = [(k, f"{last[k]:.2f}", f"{spread[k]:.2f}" if k in spread else "") for k in ("pos_mm", "rot_deg", "width_mm")
+            if k in last]
+    return MaterializeResult(metadata={
+        "path": MetadataValue.path(str(out)),
+        "step": res.step, "resumed_from": res.resumed_from if res.resumed_from is not None else -1,
+        "samples_per_s": res.samples_per_s, "train_episodes": res.n_train_episodes, "val_episodes": res.n_val_episodes,
+        "final_loss": float(res.final_loss),
+        **{f"val/{k}": float(v) for k, v in last.items()},
+        "validation": markdown_counts("validation action error vs the demonstrations' spread", rows,
+                                      ("error", "policy", "spread")),
+        "loss_curve": MetadataValue.path(str(picture)),
+        "preview": MetadataValue.md(f"![loss]({picture.as_uri()})"),
+    })
