@@ -227,5 +227,6 @@ def test_umi_train_command(single: Path, tmp_path: Path) -> None:
     assert "trained 2 steps" in res.output and "validation (1 held-out episodes)" in res.output
     doc = json.loads((tmp_path / "run" / CONFIG_FILE).read_text())
     assert doc["policy"]["unet_channels"] == [64, 128, 256] and doc["data"]["action_repr"] == "delta"
+    assert (tmp_path / "run" / "loss_curve.png").stat().st_size > 5_000
     bad = CliRunner().invoke(app, [*args[:5], "--preset", "huge"])
     assert bad.exit_code == 2 and "preset must be one of" in bad.output

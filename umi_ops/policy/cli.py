@@ -58,9 +58,15 @@ def train_command(
         raise typer.Exit(2) from None
     if int(os.environ.get("RANK", "0")) != 0:
         return
+    from umi_ops.policy.pictures import training_picture
+
+    last = res.val or {}
+    spread = {k: last[f"{k}_spread"] for k in ("pos_mm", "rot_deg", "width_mm") if f"{k}_spread" in last}
+    picture = training_picture(res.out_dir / "loss_curve.png", res.loss_history, res.val_history, spread,
+                               title=f"{res.out_dir.name}: {preset}, {action_repr}, {res.step} steps")
     resumed = f" (resumed from step {res.resumed_from})" if res.resumed_from is not None else ""
     typer.echo(f"trained {res.step} steps{resumed} in {res.wall_s:.0f} s, {res.samples_per_s:.1f} samples/s; "
-               f"final loss {res.final_loss:.4f}; checkpoint {res.out_dir}")
+               f"final loss {res.final_loss:.4f}; checkpoint {res.out_dir} (loss curve {picture})")
     if res.val is not None:
         v = res.val
         typer.echo(f"validation ({res.n_val_episodes} held-out episodes): loss {v['val_loss']:.4f}, action error "
