@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import FakeArm, FakeCamera, FakeClock, calibration
+from deploy_fakes import FakeArm, FakeCamera, FakeClock, calibration
 
 from deploy.controller import (
     ActionChunk,
@@ -15,6 +15,11 @@ from deploy.controller import (
     SafetyStop,
 )
 from umi_ops.policy.representation import actions_from_poses
+
+
+@pytest.fixture
+def fake_clock() -> FakeClock:
+    return FakeClock(10.0)
 
 
 def _one(clock: FakeClock, config: ControllerConfig | None = None, **cal: float

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 from scipy.spatial.transform import Rotation
 
 from deploy.arm import ArmState, CameraFrame
@@ -112,8 +111,3 @@ class FakeCamera:
 def calibration(arm_s: float = 0.1, gripper_s: float = 0.08, camera_s: float = 0.12, proprio_s: float = 0.003
                 ) -> LatencyCalibration:
     return LatencyCalibration(robot="ur5e", arm_s=arm_s, gripper_s=gripper_s, camera_s=camera_s, proprio_s=proprio_s)
-
-
-@pytest.fixture
-def fake_clock() -> FakeClock:
-    return FakeClock(10.0)
