@@ -24,6 +24,7 @@ from __future__ import annotations
 import bisect
 import logging
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -81,6 +82,7 @@ class ControllerConfig:
     obs_horizon: int = 2
     obs_dt: float = 0.1
     latency_matching: bool = True
+    frame_window: int = 64  # newest frames read per camera per cycle: must span (obs_horizon - 1) * obs_dt
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
@@ -88,8 +90,9 @@ class ControllerConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
-        if self.obs_horizon < 1:
-            raise ValueError(f"obs_horizon must be >= 1, got {self.obs_horizon}")
+        if self.obs_horizon < 1 or self.frame_window < self.obs_horizon:
+            raise ValueError(f"need obs_horizon >= 1 and frame_window >= obs_horizon, got {self.obs_horizon}, "
+                             f"{self.frame_window}")
 
 
 @dataclass(frozen=True)
@@ -205,6 +208,13 @@ class LatencyMatchedController:
         self.events: list[SafetyEvent] = []
         self.stop_reason: str | None = None
 
+    @classmethod
+    def from_latency_files(cls, arms: Sequence[Arm], cameras: Sequence[Camera],
+                           latency_files: Sequence[str | os.PathLike[str]], config: ControllerConfig | None = None
+                           ) -> LatencyMatchedController:
+        """With each arm's latencies read from its ``latency.json`` (:func:`deploy.latency.calibrate_latency`)."""
+        return cls(arms, cameras, [LatencyCalibration.read(p) for p in latency_files], config)
+
     # --- latencies in use (zero without latency matching) -----------------------------------------------
     def _lat(self, i: int, key: str) -> float:
         return float(getattr(self.latencies[i], key)) if self.config.latency_matching else 0.0
@@ -252,7 +262,7 @@ class LatencyMatchedController:
                 raise SafetyStop(self.stop_reason)
             window = self._lat(i, "camera_s") + span + 0.5
             states.append(arm.state_history(window) or [s])
-        frames = [cam.recent_frames(max(8, 2 * cfg.obs_horizon) + int(60 * (span + 0.5))) for cam in self.cameras]
+        frames = [cam.recent_frames(cfg.frame_window) for cam in self.cameras]
         t_cap = [np.array([f.t_receive for f in fr]) - self._lat(i, "camera_s") for i, fr in enumerate(frames)]
         t_last = min(float(tc[-1]) for tc in t_cap)  # the newest time every camera has a frame of
         t_ref = t_last - cfg.obs_dt * np.arange(cfg.obs_horizon)[::-1]  # (To,)

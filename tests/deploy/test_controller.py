@@ -3,6 +3,9 @@ interpolation, soft sync, send-ahead times, stale actions, and every safety chec
 
 from __future__ import annotations
 
+import dataclasses
+from pathlib import Path
+
 import numpy as np
 import pytest
 from deploy_fakes import FakeArm, FakeCamera, FakeClock, calibration
@@ -169,3 +172,14 @@ def test_camera_stall_stops_the_arm(fake_clock: FakeClock) -> None:
     assert arm.stop_reason is not None and "camera 0 stale" in arm.stop_reason
     (rep,) = ctl.act(_chunk(arm, obs.t + 0.1 * np.arange(4)), obs)
     assert arm.poses == [] and rep.rejected
+
+
+def test_latencies_come_from_the_latency_file(fake_clock: FakeClock, tmp_path: Path) -> None:
+    path = calibration(arm_s=0.11, camera_s=0.12).write(tmp_path / "latency.json")
+    arm, cam = FakeArm(fake_clock), FakeCamera(fake_clock)
+    ctl = LatencyMatchedController.from_latency_files([arm], [cam], [path])
+    obs = ctl.get_obs()
+    (rep,) = ctl.act(_chunk(arm, obs.t + 0.1 * np.arange(8)), obs)
+    assert rep.pose_times[-1] == pytest.approx(obs.t + 0.7 - 0.11)
+    with pytest.raises(ValueError, match="franka"):
+        LatencyMatchedController([arm], [cam], [dataclasses.replace(calibration(), robot="franka")])
