@@ -91,6 +91,15 @@ def dataset(
                f"-> {out} (run {res.run_id})")
 
 
+def _register() -> None:
+    from deploy.cli import calibrate_latency_command
+
+    app.command("calibrate-latency")(calibrate_latency_command)
+
+
+_register()
+
+
 def main() -> None:
     app()
 
