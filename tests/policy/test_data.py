@@ -11,6 +11,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 from scipy.spatial.transform import Rotation
+from synthetic import smooth_lowdim
 from torch.utils.data import DataLoader
 
 from umi_ops.datasets.zarr_export import ReplayBufferWriter
@@ -33,19 +34,7 @@ def write_dataset(root: Path, n_robots: int, lengths: tuple[int, ...] = EPISODES
     out: dict[str, list[np.ndarray]] = {}
     n0 = 0
     for n in lengths:
-        low: dict[str, np.ndarray] = {}
-        for i in range(n_robots):
-            pos = np.cumsum(rng.normal(scale=0.01, size=(n, 3)), axis=0) + rng.normal(scale=0.2, size=3)
-            rot = Rotation.from_rotvec(rng.normal(size=3)) * Rotation.from_rotvec(
-                np.cumsum(rng.normal(scale=0.05, size=(n, 3)), axis=0))
-            rv = rot.as_rotvec()
-            low[f"robot{i}_eef_pos"] = pos.astype(np.float32)
-            low[f"robot{i}_eef_rot_axis_angle"] = rv.astype(np.float32)
-            low[f"robot{i}_gripper_width"] = rng.uniform(0.0, 0.08, size=(n, 1)).astype(np.float32)
-            first = np.r_[pos[0], rv[0]].astype(np.float32).astype(np.float64)
-            last = np.r_[pos[-1], rv[-1]].astype(np.float32).astype(np.float64)
-            low[f"robot{i}_demo_start_pose"] = np.tile(first, (n, 1))
-            low[f"robot{i}_demo_end_pose"] = np.tile(last, (n, 1))
+        low = smooth_lowdim(rng, n, n_robots)
         w.begin_episode(n, low)
         for c in range(n_robots):
             frames = np.zeros((n, *HW, 3), dtype=np.uint8)

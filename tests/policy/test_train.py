@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
-from scipy.spatial.transform import Rotation
+from synthetic import smooth_lowdim
 
 from umi_ops.datasets.zarr_export import ReplayBufferWriter
 from umi_ops.policy.checkpoint import CONFIG_FILE, MODEL_FILE, load_policy
@@ -21,15 +20,6 @@ HW = (32, 32)
 TINY = {"encoder_width": 16, "lowdim_embed_dim": 8, "unet_channels": (16, 32), "step_embed_dim": 16}
 
 
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    """One intra-op thread: tiny CPU models run faster so, and far faster on a shared, busy machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def write_dataset(root: Path, n_robots: int, lengths: tuple[int, ...] = (12, 10, 11), seed: int = 0) -> Path:
     """A replay buffer of smooth random TCP trajectories; each frame's brightness follows the step."""
     rng = np.random.default_rng(seed)
@@ -37,17 +27,7 @@ def write_dataset(root: Path, n_robots: int, lengths: tuple[int, ...] = (12, 10,
     w = ReplayBufferWriter(root / "replay_buffer.zarr", n_robots, HW, image_codec="blosc",
                            attrs={"umi_ops": {"fps": 20, "n_robots": n_robots}})
     for n in lengths:
-        low: dict[str, np.ndarray] = {}
-        for i in range(n_robots):
-            pos = np.cumsum(rng.normal(scale=0.01, size=(n, 3)), axis=0) + rng.normal(scale=0.2, size=3)
-            rot = Rotation.from_rotvec(rng.normal(size=3)) * Rotation.from_rotvec(
-                np.cumsum(rng.normal(scale=0.05, size=(n, 3)), axis=0))
-            rv = rot.as_rotvec()
-            low[f"robot{i}_eef_pos"] = pos.astype(np.float32)
-            low[f"robot{i}_eef_rot_axis_angle"] = rv.astype(np.float32)
-            low[f"robot{i}_gripper_width"] = np.linspace(0.02, 0.08, n)[:, None].astype(np.float32)
-            low[f"robot{i}_demo_start_pose"] = np.tile(np.r_[pos[0], rv[0]], (n, 1))
-            low[f"robot{i}_demo_end_pose"] = np.tile(np.r_[pos[-1], rv[-1]], (n, 1))
+        low = smooth_lowdim(rng, n, n_robots, width=np.linspace(0.02, 0.08, n))
         w.begin_episode(n, low)
         for c in range(n_robots):
             frames = rng.integers(0, 40, size=(n, *HW, 3), dtype=np.uint8)
