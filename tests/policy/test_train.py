@@ -100,6 +100,20 @@ def test_overfits_a_tiny_dataset(tmp_path: Path) -> None:
     res = train(data, tmp_path / "run", cfg, progress=False)
     first, last = res.loss_history[0][1], min(v for _, v in res.loss_history[-5:])
     assert last * 10 <= first, res.loss_history
+    # DDIM sampling works: the trained model's sampled actions are far closer to the training actions
+    # than those of the same network untrained (an inference bug would leave them as far).
+    from umi_ops.policy.data import PolicyDataConfig, PolicyDataset
+    from umi_ops.policy.model import DiffusionPolicy
+
+    ds = PolicyDataset(data, PolicyDataConfig(action_horizon=res.model.config.action_horizon))
+    batch = torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
+    obs = {"images": batch["images"], "lowdim": batch["lowdim"]}
+    torch.manual_seed(0)
+    fresh = DiffusionPolicy(res.model.config, res.model.normalizer).eval()
+    errs = [action_errors(m.predict_action(obs, generator=torch.Generator().manual_seed(0)).double(),
+                          batch["action"].double(), 1) for m in (res.model.eval(), fresh)]
+    assert float(errs[0]["rot_deg"]) < 0.5 * float(errs[1]["rot_deg"]), errs
+    assert float(errs[0]["pos_mm"]) < float(errs[1]["pos_mm"]), errs
 
 
 def test_resume_after_interruption_matches_uninterrupted(single: Path, tmp_path: Path) -> None:
