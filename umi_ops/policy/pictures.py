@@ -28,7 +28,7 @@ def training_picture(path: Path, loss_history: Sequence[tuple[int, float]], val_
         s, v = np.array(loss_history, dtype=float).T
         ax.plot(s, v, lw=0.8, color="tab:blue", alpha=0.6, label="train loss")
         k = max(1, len(v) // 50)
-        if len(v) > k:
+        if k > 1:
             ax.plot(s[k - 1:], np.convolve(v, np.ones(k) / k, mode="valid"), lw=1.8, color="tab:blue",
                     label=f"train loss (mean of {k})")
     vs = [h for h in val_history if "step" in h]
