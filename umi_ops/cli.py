@@ -36,6 +36,24 @@ def sql(
     typer.echo(format_table(cols, rows))
 
 
+@app.command("doctor")
+def doctor(
+    scene: Annotated[str, typer.Argument(help="Scene folder name under $UMI_DATA/sessions/.")],
+    root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+) -> None:
+    """Print every problem found in SCENE (from the catalog), its reason and what to do; exit 1 if any."""
+    from umi_ops.doctor import diagnose
+
+    problems = diagnose(data_root(root), scene)
+    if not problems:
+        typer.echo(f"{scene}: no problems found")
+        return
+    typer.echo(f"{scene}: {len(problems)} problem{'s' if len(problems) != 1 else ''}")
+    for p in problems:
+        typer.echo(f"- [{p.stage}] {p.subject}: {p.reason}\n    what to do: {p.remedy}")
+    raise typer.Exit(1)
+
+
 @app.command("scenes")
 def scenes(
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,

@@ -192,6 +192,13 @@ def test_bad_files_are_rows_and_checks_report(data_root: Path) -> None:
     assert [(e[1], e[2]) for e in eps] == [(False, "no_usable_frames")] and "COPY_OF_DEMO" in str(eps[0][0])
     d = CliRunner().invoke(app, ["dataset", "--scene", "bad"])
     assert d.exit_code == 1 and "no valid episode matches the selection" in d.output
+    # umi doctor: every problem of the scene with its reason and a remedy; a clean scene has none.
+    doc = CliRunner().invoke(app, ["doctor", "bad"])
+    assert doc.exit_code == 1, doc.output
+    for want in ("[videos] EMPTY.MP4", "[videos] NOTES.MP4", "[videos] GH010003.MP4", "delete one copy",
+                 "no usable mapping video", "[map] bad", "[episodes] bad:COPY_OF_DEMO-0", "what to do:"):
+        assert want in doc.output, (want, doc.output)
+    assert "[videos] GH010002.MP4" not in doc.output  # the calibration video is fine
 
 
 def test_umi_run_all_skips_scenes_still_being_copied(data_root: Path) -> None:
