@@ -18,7 +18,8 @@ correction of their own.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -67,6 +68,21 @@ class CameraFrame:
     t_receive: float
     image: NDArray[np.uint8] | None = None
     displayed_time: float | None = None
+    # simulator only: what a perfect detector would see at the capture (name -> T_cam_obj 4x4, "table" = the
+    # table tag frame); scripted policies read it, learned ones never do
+    scene: Mapping[str, FloatArray] | None = field(default=None, repr=False, compare=False)
+    # a backend that renders on demand (the simulator) puts the renderer of this frame here
+    render: Callable[[], NDArray[np.uint8]] | None = field(default=None, repr=False, compare=False)
+
+    def get_image(self) -> NDArray[np.uint8] | None:
+        """The frame's image: ``image``, else rendered now by ``render`` (and kept), else None."""
+        if self.image is not None:
+            return self.image
+        if self.render is None:
+            return None
+        img = self.render()
+        object.__setattr__(self, "image", img)
+        return img
 
 
 @runtime_checkable

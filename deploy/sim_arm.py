@@ -16,7 +16,9 @@ Latencies the controller does not know (:class:`SimLatencies`, seeded jitter):
   analogue of UMI's rolling QR code): ``displayed_time`` is its capture time. The true capture time is
   kept by the simulator (:meth:`SimArm.true_capture_time`, for evaluation only).
 
-Rendering is not done here yet: frames carry ``image=None`` unless a ``renderer`` is given.
+Alone, a SimArm has no scene: frames carry ``image=None`` unless a ``renderer`` is given. Inside a
+:class:`deploy.sim_world.SimWorld` (task objects under physics, the wrist fisheye camera, a second arm)
+the world steps every arm together and supplies each frame's renderer and perception (``frame_source``).
 """
 
 from __future__ import annotations
@@ -40,6 +42,9 @@ from umi_ops.kinematics.robots import TCP_SITE, UmiGripperModel, build_model, ro
 log = logging.getLogger(__name__)
 
 Renderer = Callable[[mujoco.MjModel, mujoco.MjData], NDArray[np.uint8]]
+# called at each frame capture with (frame index, capture time): (a renderer of that frame or None, what a
+# perfect detector sees then: name -> T_cam_obj, or None)
+FrameSource = Callable[[int, float], tuple[Callable[[], NDArray[np.uint8]] | None, dict[str, FloatArray] | None]]
 
 
 @dataclass(frozen=True)
@@ -141,6 +146,8 @@ class SimArm:
         self._clock = SimClock(self.config.control_hz)
         self._connected = False
         self._stop_reason: str | None = None
+        self.frame_source: FrameSource | None = None
+        self.stepper: Callable[[int], None] | None = None  # set by a SimWorld: steps the whole world n ticks
 
     # --- Arm protocol -----------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -198,6 +205,9 @@ class SimArm:
     def sleep(self, dt: float) -> None:
         self._require()
         n = max(1, round(dt * self.config.control_hz))
+        if self.stepper is not None:
+            self.stepper(n)
+            return
         for _ in range(n):
             self._tick()
 
@@ -253,6 +263,33 @@ class SimArm:
         return list(self._frames)[-n:] if n > 0 else []
 
     # --- simulator only: fault injection and ground truth (never used by the controller) ----------------
+    def teleport(self, T_world_tcp: FloatArray, iters: int = 300, tol: float = 1e-4) -> float:
+        """Put the arm at rest at the joints that reach ``T_world_tcp`` (IK from the rest pose); the set-up
+        before an episode. Returns the remaining position error (m); raises ValueError if above 1 mm."""
+        self._require()
+        q = self._q_rest.copy()
+        T = np.asarray(T_world_tcp, dtype=np.float64)
+        for _ in range(iters):
+            self.q = q
+            q = self._solve_ik(T)
+            self._set_q(self._ik, q)
+            if np.linalg.norm(self._tcp(self._ik)[:3, 3] - T[:3, 3]) < tol:
+                break
+        self.q, self.v, self._q_des_prev = q.copy(), np.zeros_like(q), q.copy()
+        self._set_q(self.data, self.q)
+        err = float(np.linalg.norm(self._tcp(self.data)[:3, 3] - T[:3, 3]))
+        if err > 1e-3:
+            raise ValueError(f"{self.robot}: cannot reach the start pose {np.round(T[:3, 3], 3).tolist()} "
+                             f"(IK error {err * 1000:.1f} mm)")
+        now = self.clock()
+        self._pose_traj = PoseTrajectory(self._tcp(self.data), now - 10.0)
+        self._in_flight.clear()
+        self._states.clear()
+        self._truth.clear()
+        self._measure(now)
+        self._states.append(self._in_flight.popleft())
+        return err
+
     def stall_camera(self, t_start: float, t_end: float = math.inf) -> None:
         """Frames captured in ``[t_start, t_end)`` are never delivered (a camera or capture-card stall)."""
         self._stall = (t_start, t_end)
@@ -276,6 +313,10 @@ class SimArm:
     def _set_q(self, d: mujoco.MjData, q: FloatArray) -> None:
         d.qpos[self._qadr] = q
         mujoco.mj_kinematics(self.model, d)
+
+    def tcp_pose(self) -> FloatArray:
+        """The TCP pose (4x4) now, in the frame the arm believes its base stands in (simulator side)."""
+        return self._tcp(self.data)
 
     def _tcp(self, d: mujoco.MjData) -> FloatArray:
         return se3.make_T(d.site_xmat[self._site].reshape(3, 3).copy(), d.site_xpos[self._site].copy())
@@ -308,6 +349,11 @@ class SimArm:
         return q
 
     def _tick(self) -> None:
+        self.advance()
+        self.sense()
+
+    def advance(self) -> None:
+        """One tick of the arm's own motion (a world calls this for every arm, then steps physics, then sense)."""
         cfg, lat = self.config, self.latencies
         dt = 1.0 / cfg.control_hz
         self._clock.advance()
@@ -332,6 +378,10 @@ class SimArm:
             self._pose_traj.forget_before(now - lat.arm_s - 1.0)
             self._width_traj.forget_before(now - lat.gripper_s - 1.0)
         self._set_q(self.data, self.q)
+
+    def sense(self) -> None:
+        """Measure the state, capture due frames, deliver what has arrived (after :meth:`advance`)."""
+        now = self._clock.now()
         self._measure(now)
         self._capture_frames(now)
         while self._in_flight and self._in_flight[0].t_receive <= now + 1e-12:
@@ -365,5 +415,6 @@ class SimArm:
             if self._stall is not None and self._stall[0] <= t_cap < self._stall[1]:
                 continue
             image = self.renderer(self.model, self.data) if self.renderer is not None else None
+            render, scene = self.frame_source(k, t_cap) if self.frame_source is not None else (None, None)
             self._frames_in_flight.append(CameraFrame(frame_idx=k, t_receive=t_rec, image=image,
-                                                      displayed_time=t_cap))
+                                                      displayed_time=t_cap, scene=scene, render=render))

@@ -305,19 +305,22 @@ def _strip_visuals(spec: mujoco.MjSpec) -> None:
 
 
 def build_arm_spec(
-    name: str, mount: ToolMount | None = None, gripper: UmiGripperModel | None = None, visuals: bool = True
+    name: str, mount: ToolMount | None = None, gripper: UmiGripperModel | None = None, visuals: bool = True,
+    with_gripper: bool = True,
 ) -> mujoco.MjSpec:
     """The arm ``name`` with a UMI gripper at its flange, as an :class:`mujoco.MjSpec` (base frame = its world).
 
     ``mount`` defaults to the robot's :attr:`RobotSpec.mount`. With ``visuals=False`` the render meshes
-    are dropped (faster to compile; collisions are unchanged). Attach it into a scene with
+    are dropped (faster to compile; collisions are unchanged). ``with_gripper=False`` leaves the flange bare
+    (a scene that draws its own gripper there). Attach it into a scene with
     ``scene.attach(spec, frame=..., prefix=...)``.
     """
     if name not in _LOADERS:
         raise ValueError(f"unknown robot {name!r}; known robots: {', '.join(ROBOT_NAMES)}")
     spec = _LOADERS[name]()
     m = mount or robot_spec(name).mount
-    add_umi_gripper(spec.body(FLANGE_BODY), m.T_flange_tcp, gripper)
+    if with_gripper:
+        add_umi_gripper(spec.body(FLANGE_BODY), m.T_flange_tcp, gripper)
     if not visuals:
         _strip_visuals(spec)
     for light in list(spec.lights):

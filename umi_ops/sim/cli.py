@@ -33,7 +33,7 @@ def _indices(text: str, option: str) -> tuple[int, ...]:
 
 
 def main(
-    task: str = typer.Option("cup_arrangement", help="Virtual task (cup_arrangement, box_lift)."),
+    task: str = typer.Option("cup_arrangement", help="Virtual task (cup_arrangement, dynamic_toss, box_lift)."),
     scene: str = typer.Option("demo_cup", help="Scene folder name under $UMI_DATA/sessions/."),
     demos: int = typer.Option(8, help="Number of demonstrations."),
     seed: int = typer.Option(0, help="Seed: the same seed gives the same session."),

@@ -13,6 +13,7 @@ far the optical axis points down, roll = rotation about the optical axis.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +30,7 @@ DENSE_RATE_HZ = 1000.0
 _R_LEVEL = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 
-def orientation(yaw: FloatArray, pitch: FloatArray, roll: FloatArray) -> FloatArray:
+def orientation(yaw: FloatArray | float, pitch: FloatArray | float, roll: FloatArray | float) -> FloatArray:
     """Camera rotation(s) ``R_world_cam`` (…,3,3) from yaw/pitch/roll (rad)."""
     yaw, pitch, roll = np.broadcast_arrays(np.asarray(yaw, float), np.asarray(pitch, float), np.asarray(roll, float))
     Rz = Rotation.from_euler("z", yaw.reshape(-1, 1)).as_matrix()
@@ -90,6 +91,61 @@ class DenseTrajectory:
 def min_jerk(s: FloatArray) -> FloatArray:
     s = np.clip(s, 0.0, 1.0)
     return s**3 * (10 - 15 * s + 6 * s * s)
+
+
+@dataclass(frozen=True)
+class PoseKey:
+    """Reach pose ``T`` (4x4) and finger ``width`` (m) after ``duration`` s moving at ``velocity`` (m/s, (3,),
+    the TCP's linear velocity on arrival; zero stops there), then hold ``hold`` s (only when at rest)."""
+
+    T: FloatArray
+    width: float
+    duration: float = 1.0
+    hold: float = 0.0
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @classmethod
+    def at(cls, p: FloatArray | tuple[float, ...], yaw: float, pitch: float, width: float, duration: float = 1.0,
+           hold: float = 0.0, roll: float = 0.0, velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> PoseKey:
+        """From a TCP position and the :func:`orientation` yaw / pitch / roll."""
+        return cls(se3.make_T(orientation(yaw, pitch, roll), np.asarray(p, dtype=np.float64)), width, duration, hold,
+                   velocity)
+
+
+def _quintic(s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Quintic Hermite basis with zero end accelerations: (start pos, start vel, end pos, end vel) weights."""
+    s2, s3 = s * s, s * s * s
+    return (1 - 10 * s3 + 15 * s3 * s - 6 * s3 * s2, s - 6 * s3 + 8 * s3 * s - 3 * s3 * s2,
+            10 * s3 - 15 * s3 * s + 6 * s3 * s2, -4 * s3 + 7 * s3 * s - 3 * s3 * s2)
+
+
+def pose_plan(keys: list[PoseKey]) -> DenseTrajectory:
+    """Join ``keys`` (the first is the start, at rest) at :data:`DENSE_RATE_HZ`: positions by quintic Hermite
+    segments with each key's arrival velocity (minimum-jerk between keys at rest), rotations by the shortest
+    arc eased by the minimum-jerk profile, widths by the minimum-jerk profile."""
+    from scipy.spatial.transform import Slerp
+
+    if len(keys) < 2:
+        raise ValueError(f"a plan needs at least 2 keys, got {len(keys)}")
+    t_end = keys[0].hold + sum(max(k.duration, 1e-3) + k.hold for k in keys[1:])
+    n = int(np.floor(t_end * DENSE_RATE_HZ)) + 1
+    t = np.arange(n) / DENSE_RATE_HZ
+    p = np.repeat(keys[0].T[:3, 3][None], n, axis=0)
+    R = np.repeat(keys[0].T[:3, :3][None], n, axis=0)
+    w = np.full(n, keys[0].width)
+    cursor = keys[0].hold
+    for a, b in itertools.pairwise(keys):
+        dur = max(b.duration, 1e-3)
+        sel = t >= cursor
+        s = np.clip((t[sel] - cursor) / dur, 0.0, 1.0)
+        h00, h10, h01, h11 = _quintic(s)
+        p[sel] = (h00[:, None] * a.T[:3, 3] + h10[:, None] * dur * np.asarray(a.velocity) + h01[:, None] * b.T[:3, 3]
+                  + h11[:, None] * dur * np.asarray(b.velocity))
+        m = min_jerk(s)
+        w[sel] = a.width + m * (b.width - a.width)
+        R[sel] = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a.T[:3, :3], b.T[:3, :3]])))(m).as_matrix()
+        cursor += dur + b.hold
+    return DenseTrajectory(t=t, p_tcp=p, R=R, width=w)
 
 
 def keyframe_motion(keyframes: list[Keyframe], rng: np.random.Generator, noise: float = 1.0) -> DenseTrajectory:

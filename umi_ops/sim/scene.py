@@ -100,7 +100,7 @@ class SceneAssets:
 ObjectsBuilder = Callable[[SceneAssets, np.random.Generator], str]
 
 
-def _room(assets: SceneAssets, rng: np.random.Generator) -> str:
+def _room(assets: SceneAssets, rng: np.random.Generator, clear_far_edge: bool = False) -> str:
     """Floor, four walls (one deliberately plain), table with legs, clutter with unique textures."""
     hx, hy = ROOM_HALF
     h = ROOM_HEIGHT
@@ -150,6 +150,8 @@ def _room(assets: SceneAssets, rng: np.random.Generator) -> str:
         if k < 4:  # far end of the table top, out of the task's way
             pos = (rng.uniform(-0.5, 0.5), TABLE_CENTER_Y + ty - rng.uniform(0.04, 0.1), 0.0)
             size = (rng.uniform(0.03, 0.07), rng.uniform(0.02, 0.04), rng.uniform(0.02, 0.08))
+            if clear_far_edge:  # keep the middle of the far edge free (things are thrown over it)
+                pos = (float(np.sign(pos[0]) or 1.0) * (0.4 + 0.2 * abs(pos[0])), pos[1], pos[2])
         else:
             ang = rng.uniform(0, 2 * np.pi)
             rad = rng.uniform(0.9, 1.9)
@@ -268,13 +270,15 @@ def build_scene_xml(
     seed: int,
     offscreen_size: int,
     timestep: float = 0.002,
+    clear_far_edge: bool = False,
 ) -> tuple[str, dict[str, bytes]]:
-    """MJCF text and its in-memory assets. ``seed`` fixes every texture and the clutter layout."""
+    """MJCF text and its in-memory assets. ``seed`` fixes every texture and the clutter layout;
+    ``clear_far_edge`` moves the clutter on the table's far edge out to its corners (same draws)."""
     if n_grippers not in (1, 2):
         raise ValueError(f"n_grippers must be 1 or 2, got {n_grippers}")
     rng = np.random.default_rng(seed)
     assets = SceneAssets()
-    room = _room(assets, rng)
+    room = _room(assets, rng, clear_far_edge)
     tag = _table_tag(assets, tags)
     objs = objects(assets, rng)
     grippers = "\n".join(_gripper(i, gripper_model, tags, assets) for i in range(n_grippers))

@@ -29,14 +29,21 @@ PARKED = se3.translation(0.0, 0.0, -3.0)  # below the floor, out of every view
 
 class VirtualWorld:
     def __init__(
-        self, task: Task, n_grippers: int, tags: TagConfig, gripper: GripperModel, seed: int, face_size: int
+        self, task: Task, n_grippers: int, tags: TagConfig, gripper: GripperModel, seed: int, face_size: int,
+        extend: Callable[[mujoco.MjSpec], None] | None = None,
     ) -> None:
+        """``extend``, if given, edits the scene's :class:`mujoco.MjSpec` before it compiles (e.g. adds robot arms)."""
         xml, assets = build_scene_xml(
             n_grippers=n_grippers, gripper_model=gripper, tags=tags, objects=task.objects_xml, seed=seed,
-            offscreen_size=face_size,
+            offscreen_size=face_size, clear_far_edge=bool(getattr(task, "clear_far_edge", False)),
         )
         self.xml = xml
-        self.model = mujoco.MjModel.from_xml_string(xml, assets)
+        if extend is None:
+            self.model = mujoco.MjModel.from_xml_string(xml, assets)
+        else:
+            spec = mujoco.MjSpec.from_string(xml, assets=assets)
+            extend(spec)
+            self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         self.task = task
         self.gripper = gripper
@@ -78,9 +85,24 @@ class VirtualWorld:
             v = self._obj_qvel[name]
             self.data.qvel[v : v + 6] = 0.0
 
+    def set_object_velocity(self, name: str, v: FloatArray, omega: FloatArray) -> None:
+        """Linear ``v`` (m/s) and angular ``omega`` (rad/s) velocity of a free object, both world frame."""
+        a = self._obj_qvel[name]
+        self.data.qvel[a : a + 3] = v
+        self.data.qvel[a + 3 : a + 6] = self.object_pose(name)[:3, :3].T @ omega  # MuJoCo: body frame
+
     def object_pose(self, name: str) -> FloatArray:
         b = self._obj_body[name]
         return se3.make_T(self.data.xmat[b].reshape(3, 3).copy(), self.data.xpos[b].copy())
+
+
+def trajectory_twist(traj: DenseTrajectory, t: float, T_world_obj: FloatArray, dt: float = 2e-3
+                     ) -> tuple[FloatArray, FloatArray]:
+    """World velocity ``(v, omega)`` of a point rigidly held at ``T_world_obj`` by ``traj``'s TCP at time ``t``."""
+    Ta, Tb = traj.T_world_tcp(max(t - dt, 0.0)), traj.T_world_tcp(t)
+    omega = Rotation.from_matrix(Tb[:3, :3] @ Ta[:3, :3].T).as_rotvec() / dt
+    v_tcp = (Tb[:3, 3] - Ta[:3, 3]) / dt
+    return v_tcp + np.cross(omega, T_world_obj[:3, 3] - Tb[:3, 3]), omega
 
 
 @dataclass
@@ -126,6 +148,8 @@ def rollout(
                     held[a.obj] = (a, T_tcp_obj)
                 world.set_object(a.obj, trajectories[a.gripper].T_world_tcp(t) @ held[a.obj][1])
             elif a.obj in held and t >= a.t_off:
+                if a.release_velocity:
+                    world.set_object_velocity(a.obj, *trajectory_twist(trajectories[a.gripper], t, world.object_pose(a.obj)))
                 del held[a.obj]
 
     m, d = world.model, world.data

@@ -21,12 +21,14 @@ FloatArray = NDArray[np.float64]
 @dataclass(frozen=True)
 class Attachment:
     """While ``t_on <= t < t_off`` the object moves rigidly with gripper ``gripper``'s TCP
-    (the grasp: a constraint that engages only while the fingers hold it)."""
+    (the grasp: a constraint that engages only while the fingers hold it). With ``release_velocity``
+    the object leaves the fingers with the gripper's velocity at ``t_off`` (a toss); otherwise at rest."""
 
     obj: str
     gripper: int
     t_on: float
     t_off: float
+    release_velocity: bool = False
 
 
 @dataclass

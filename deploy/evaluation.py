@@ -1,0 +1,273 @@
+"""Closed-loop evaluation: seeded episodes of a task on simulated arms through the latency-matched controller.
+
+One episode: a :class:`deploy.sim_world.SimWorld` with the task's objects at a seeded initial state, the
+arm(s) put at the task's start pose, then UMI's loop: observe, infer, send (every ``steps_per_inference``
+policy steps), with an optional simulated inference time between observing and sending. After the policy
+is done (its plan, or the task's time limit) the world settles and the task's check says success.
+Rows of :data:`RESULT_COLUMNS` go to ``results.parquet``; optional rollout videos (third-person view beside
+the wrist fisheye) and the joint velocities for the plots.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pyarrow as pa
+from numpy.typing import NDArray
+
+from deploy.controller import ControllerConfig, LatencyMatchedController, Observation, Policy, SafetyStop
+from deploy.latency import LatencyCalibration
+from deploy.scripted import ScriptedPolicy
+from deploy.sim_arm import SimArmConfig, SimLatencies
+from deploy.sim_world import SimWorld
+from deploy.tasks import DeployTask, get_deploy_task
+from umi_ops import se3
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+RESULT_COLUMNS = ("episode", "robot", "task", "policy", "latency_matching", "speed", "success", "objects_total",
+                  "objects_success", "seed", "detail", "stop_reason", "safety_events", "duration_s")
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """One evaluation run (every episode shares it but its seed).
+
+    policy: "scripted" or a checkpoint directory. speed: execution speed factor (None: the task's).
+    steps_per_inference: policy steps executed between inferences (UMI: 6). inference_s: simulated seconds
+    between observing and sending (the inference time a real loop spends). base_move: (time from the
+    episode start in s, dx, dy in m) moves the true robot base unannounced. anchor: the scripted policy's
+    "each" (relative, re-perceived) or "first" (absolute-like) table anchor.
+    """
+
+    task: str = "cup_arrangement"
+    robot: str = "ur5e"
+    policy: str = "scripted"
+    latency_matching: bool = True
+    speed: float | None = None
+    policy_dt: float = 0.1
+    horizon: int = 16
+    steps_per_inference: int = 6
+    inference_s: float = 0.0
+    control_hz: float = 500.0
+    latencies: SimLatencies = field(default_factory=SimLatencies)
+    base_move: tuple[float, float, float] | None = None
+    anchor: Literal["each", "first"] = "each"
+    seed: int = 0
+    wrist_size: tuple[int, int] = (320, 240)
+    video_fps: float = 10.0
+    settle_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        get_deploy_task(self.task)
+        if self.steps_per_inference < 1 or self.horizon < self.steps_per_inference:
+            raise ValueError(f"need 1 <= steps_per_inference <= horizon, got {self.steps_per_inference}, {self.horizon}")
+        if self.speed is not None and not (math.isfinite(self.speed) and self.speed > 0):
+            raise ValueError(f"speed must be > 0, got {self.speed}")
+        if self.inference_s < 0:
+            raise ValueError(f"inference_s must be >= 0, got {self.inference_s}")
+
+    @property
+    def task_def(self) -> DeployTask:
+        return get_deploy_task(self.task)
+
+    @property
+    def run_speed(self) -> float:
+        return self.speed if self.speed is not None else self.task_def.speed
+
+
+@dataclass
+class EpisodeResult:
+    row: dict[str, Any]
+    t: FloatArray  # (N,) s, every control tick
+    qd: FloatArray  # (N, n_joints) rad/s, arm 0
+    qd_max: FloatArray  # (n_joints,) rad/s limits
+    events: list[tuple[float, str]]
+
+
+class PolicyRunner:
+    """What an episode needs of a policy: a fresh per-episode callable and how long to run it."""
+
+    name: str
+    needs_images: bool
+    obs_horizon: int
+
+    def make(self, task: DeployTask, world: SimWorld, cfg: RolloutConfig) -> tuple[Policy, Callable[[], float]]:
+        """(policy, duration_s()) for one episode; duration_s is read after each inference."""
+        raise NotImplementedError
+
+
+class ScriptedRunner(PolicyRunner):
+    name = "scripted"
+    needs_images = False
+    obs_horizon = 2
+
+    def make(self, task: DeployTask, world: SimWorld, cfg: RolloutConfig) -> tuple[Policy, Callable[[], float]]:
+        p = ScriptedPolicy(task, world.T_cam_tcp, cfg.policy_dt, cfg.horizon, cfg.run_speed, anchor=cfg.anchor)
+        return p, lambda: p.duration_s
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+def run_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCalibration], runner: PolicyRunner,
+                video: Path | None = None) -> EpisodeResult:
+    """Run episode ``episode`` (seeded from ``cfg.seed``) and check it."""
+    task = cfg.task_def
+    s = episode_seed(cfg.seed, episode)
+    rng = np.random.default_rng(s)
+    speed = cfg.run_speed
+    arm_cfgs = [SimArmConfig(robot=cfg.robot, placement=task.placement(cfg.robot, i), control_hz=cfg.control_hz)
+                for i in range(task.n_arms)]
+    lats = [replace(cfg.latencies, seed=s + i) for i in range(task.n_arms)]
+    world = SimWorld(task.sim_task, task.grippables, arm_cfgs, lats, seed=cfg.seed,
+                     wrist_size=cfg.wrist_size if (runner.needs_images or video is not None) else None)
+    try:
+        for i, arm in enumerate(world.arms):
+            arm.teleport(task.start_pose(i))
+        world.reset(task.sample_objects(rng))
+        ctl = LatencyMatchedController(world.arms, world.arms, calibrations, ControllerConfig(
+            policy_dt=cfg.policy_dt, speed=speed, obs_horizon=runner.obs_horizon,
+            latency_matching=cfg.latency_matching, safety=task.safety))
+        policy, duration = runner.make(task, world, cfg)
+        writer = _VideoWriter(video, cfg.video_fps) if video is not None else None
+        world.sleep(0.3)  # the first frames arrive
+        t_start = world.clock()
+        t_limit = t_start + task.max_duration_s / speed
+        cycle = cfg.steps_per_inference * cfg.policy_dt / speed
+        next_infer, next_frame = t_start, t_start
+        moved = cfg.base_move is None
+        stop_reason = ""
+        t_first: float | None = None
+        while True:
+            now = world.clock()
+            if writer is not None and now >= next_frame - 1e-9:
+                writer.add(world)
+                next_frame += 1.0 / cfg.video_fps
+            if not moved and cfg.base_move is not None and now - t_start >= cfg.base_move[0]:
+                world.move_base(0, se3.translation(cfg.base_move[1], cfg.base_move[2], 0.0))
+                moved = True
+            if now >= next_infer - 1e-9:
+                try:
+                    obs: Observation = ctl.get_obs()
+                except SafetyStop as e:
+                    stop_reason = str(e)
+                    break
+                t_first = obs.t if t_first is None else t_first
+                chunk = policy(obs)
+                if cfg.inference_s > 0:
+                    world.sleep(cfg.inference_s)
+                ctl.act(chunk, obs)
+                if ctl.stop_reason is not None:
+                    stop_reason = ctl.stop_reason
+                    break
+                next_infer = now + cycle
+                if obs.t - t_first > duration() + 0.3 or now > t_limit:
+                    break
+            dt = min(next_infer, next_frame if writer is not None else math.inf) - world.clock()
+            world.sleep(max(dt, world.dt))
+        t_settle = world.clock() + cfg.settle_s
+        while world.clock() < t_settle:
+            if writer is not None:
+                writer.add(world)
+            world.sleep(1.0 / cfg.video_fps)
+        outcome = task.evaluate(world.object_poses(), world.held())
+        if writer is not None:
+            writer.close()
+        t, _, _, q = world.arms[0].truth()
+        qd = np.diff(q, axis=0) * cfg.control_hz
+        row = {
+            "episode": episode, "robot": cfg.robot, "task": cfg.task, "policy": runner.name,
+            "latency_matching": cfg.latency_matching, "speed": speed, "success": outcome.success,
+            "objects_total": outcome.objects_total, "objects_success": outcome.objects_success, "seed": s,
+            "detail": outcome.detail, "stop_reason": stop_reason,
+            "safety_events": len([e for e in ctl.events if e.action != "dropped"]),
+            "duration_s": float(world.clock() - t_start),
+        }
+        return EpisodeResult(row=row, t=t[1:] - t_start, qd=qd, qd_max=np.array(world.arms[0].spec.v_max),
+                             events=list(world.events))
+    finally:
+        world.close()
+
+
+def results_table(rows: list[dict[str, Any]]) -> pa.Table:
+    schema = pa.schema([("episode", pa.int32()), ("robot", pa.string()), ("task", pa.string()),
+                        ("policy", pa.string()), ("latency_matching", pa.bool_()), ("speed", pa.float64()),
+                        ("success", pa.bool_()), ("objects_total", pa.int32()), ("objects_success", pa.int32()),
+                        ("seed", pa.int64()), ("detail", pa.string()), ("stop_reason", pa.string()),
+                        ("safety_events", pa.int32()), ("duration_s", pa.float64())])
+    return pa.Table.from_pylist([{k: r[k] for k in RESULT_COLUMNS} for r in rows], schema=schema)
+
+
+def success_table(rows: list[dict[str, Any]]) -> str:
+    """A plain-text table: one line per (robot, task, policy, latency matching, speed)."""
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["robot"], r["task"], r["policy"], r["latency_matching"], r["speed"]), []).append(r)
+    head = f"{'robot':8s} {'task':16s} {'policy':22s} {'latency':8s} {'speed':>5s} {'episodes':>8s} " \
+           f"{'success':>8s} {'objects':>9s}"
+    lines = [head, "-" * len(head)]
+    for (robot, task, policy, lm, speed), rs in groups.items():
+        n = len(rs)
+        ok = sum(r["success"] for r in rs)
+        ot, os_ = sum(r["objects_total"] for r in rs), sum(r["objects_success"] for r in rs)
+        pol = policy if len(policy) <= 22 else "..." + policy[-19:]
+        lines.append(f"{robot:8s} {task:16s} {pol:22s} {'on' if lm else 'off':8s} {speed:5.2f} {n:8d} "
+                     f"{100.0 * ok / n:7.1f}% {100.0 * os_ / max(ot, 1):8.1f}%")
+    return "\n".join(lines)
+
+
+class _VideoWriter:
+    """H.264 MP4 of the third-person view beside the wrist fisheye (both 480 x 360)."""
+
+    def __init__(self, path: Path, fps: float) -> None:
+        import av
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_name(f".{self.path.name}.part")
+        self._c = av.open(str(self._tmp), mode="w", format="mp4")
+        self._s = self._c.add_stream("libx264", rate=round(fps))
+        self._s.width, self._s.height, self._s.pix_fmt = 960, 360, "yuv420p"
+        self._s.options = {"crf": "28", "preset": "veryfast"}
+        self._av = av
+
+    def add(self, world: SimWorld) -> None:
+        import cv2
+
+        ov = cv2.resize(world.render_overview(), (480, 360))
+        wr = cv2.resize(world.render_wrist(0), (480, 360))
+        frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(np.hstack([ov, wr]), dtype=np.uint8), format="rgb24")
+        for p in self._s.encode(frame):
+            self._c.mux(p)
+
+    def close(self) -> None:
+        for p in self._s.encode():
+            self._c.mux(p)
+        self._c.close()
+        self._tmp.replace(self.path)
+
+
+def run_evaluation(cfg: RolloutConfig, episodes: int, calibrations: list[LatencyCalibration], runner: PolicyRunner,
+                   out: Path | None = None, videos: int = 1,
+                   progress: Callable[[int, dict[str, Any]], None] | None = None) -> list[EpisodeResult]:
+    """``episodes`` seeded episodes; with ``out``, rollout videos of the first ``videos`` under ``out/videos``."""
+    results = []
+    for e in range(episodes):
+        video = None
+        if out is not None and e < videos:
+            lm = "matched" if cfg.latency_matching else "unmatched"
+            video = Path(out) / "videos" / f"{cfg.task}_{cfg.robot}_{runner.name}_{lm}_ep{e:03d}.mp4"
+        r = run_episode(cfg, e, calibrations, runner, video)
+        results.append(r)
+        if progress is not None:
+            progress(e, r.row)
+    return results
