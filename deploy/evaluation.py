@@ -98,6 +98,8 @@ class PolicyRunner:
     name: str
     needs_images: bool
     obs_horizon: int
+    obs_dt: float = 0.1  # seconds between observation steps
+    wrist_size: tuple[int, int] | None = None  # (width, height) the policy's images come from; None: the config's
 
     def make(self, task: DeployTask, world: SimWorld, cfg: RolloutConfig) -> tuple[Policy, Callable[[], float]]:
         """(policy, duration_s()) for one episode; duration_s is read after each inference."""
@@ -128,14 +130,15 @@ def run_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCali
     arm_cfgs = [SimArmConfig(robot=cfg.robot, placement=task.placement(cfg.robot, i), control_hz=cfg.control_hz)
                 for i in range(task.n_arms)]
     lats = [replace(cfg.latencies, seed=s + i) for i in range(task.n_arms)]
+    wrist = runner.wrist_size or cfg.wrist_size
     world = SimWorld(task.sim_task, task.grippables, arm_cfgs, lats, seed=cfg.seed,
-                     wrist_size=cfg.wrist_size if (runner.needs_images or video is not None) else None)
+                     wrist_size=wrist if (runner.needs_images or video is not None) else None)
     try:
         for i, arm in enumerate(world.arms):
             arm.teleport(task.start_pose(i))
         world.reset(task.sample_objects(rng))
         ctl = LatencyMatchedController(world.arms, world.arms, calibrations, ControllerConfig(
-            policy_dt=cfg.policy_dt, speed=speed, obs_horizon=runner.obs_horizon,
+            policy_dt=cfg.policy_dt, speed=speed, obs_horizon=runner.obs_horizon, obs_dt=runner.obs_dt,
             latency_matching=cfg.latency_matching, safety=task.safety))
         policy, duration = runner.make(task, world, cfg)
         writer = _VideoWriter(video, cfg.video_fps) if video is not None else None
