@@ -34,3 +34,95 @@ def calibrate_latency_command(
     for key in ("arm_s", "gripper_s", "camera_s", "proprio_s"):
         typer.echo(f"{key:10s} {getattr(cal, key) * 1000:7.1f} ms  ({cal.method[key]})")
     typer.echo(f"wrote {path}")
+
+
+def deploy_command(
+    policy: Annotated[str, typer.Option("--policy", help="'scripted' or a checkpoint directory (umi train).")] = "scripted",
+    robot: Annotated[str, typer.Option("--robot", help="Simulated robot: ur5e or franka.")] = "ur5e",
+    task: Annotated[str, typer.Option("--task", help="cup_arrangement or dynamic_toss.")] = "cup_arrangement",
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Seeded episodes to run.")] = 20,
+    no_latency_matching: Annotated[bool, typer.Option("--no-latency-matching",
+                                                      help="Ablation: take every latency as zero.")] = False,
+    speed: Annotated[float | None, typer.Option("--speed", help="Execution speed factor (default: the task's; "
+                                                "cup_arrangement 0.5).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Write results.parquet, rollout videos and the "
+                                             "joint-velocity plot here.")] = None,
+    latency: Annotated[Path | None, typer.Option("--latency", help="Latency file (default "
+                                                 "$UMI_DATA/calibration/latency_<robot>.json).")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the episodes' initial states.")] = 0,
+    videos: Annotated[int, typer.Option("--videos", min=0, help="Episodes to film (with --out).")] = 1,
+    steps_per_inference: Annotated[int, typer.Option("--steps-per-inference", min=1,
+                                                     help="Policy steps executed between inferences.")] = 6,
+    inference_s: Annotated[float, typer.Option("--inference-s", min=0.0, help="Simulated inference time (s) "
+                                               "between observing and sending.")] = 0.0,
+    base_move: Annotated[str | None, typer.Option("--base-move", help="T,DX,DY: at T s into each episode move "
+                                                  "the robot base by (DX, DY) m without telling it.")] = None,
+    root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+) -> None:
+    """Run EPISODES seeded episodes of TASK on the simulated ROBOT through the latency-matched controller and
+    print the success table."""
+    from deploy.evaluation import RolloutConfig, ScriptedRunner, results_table, run_evaluation, success_table
+    from deploy.latency import LatencyCalibration, default_latency_path
+    from deploy.pictures import joint_velocity_plot
+    from deploy.tasks import DEPLOY_TASKS
+    from umi_ops.artifacts import write_table_atomic
+    from umi_ops.kinematics.robots import ROBOT_NAMES
+
+    if robot not in ROBOT_NAMES:
+        typer.echo(f"error: unknown robot {robot!r}; known: {', '.join(ROBOT_NAMES)}", err=True)
+        raise typer.Exit(2)
+    if task not in DEPLOY_TASKS:
+        typer.echo(f"error: unknown task {task!r}; known: {', '.join(sorted(DEPLOY_TASKS))}", err=True)
+        raise typer.Exit(2)
+    lat_path = latency or default_latency_path(robot, root)
+    if not lat_path.exists():
+        typer.echo(f"error: no latency file {lat_path}: measure the arm first with "
+                   f"`umi calibrate-latency --robot {robot}` (or give --latency FILE)", err=True)
+        raise typer.Exit(2)
+    move = None
+    if base_move:
+        try:
+            tm, dx, dy = (float(v) for v in base_move.split(","))
+        except ValueError:
+            typer.echo(f"error: --base-move wants T,DX,DY (three numbers), got {base_move!r}", err=True)
+            raise typer.Exit(2) from None
+        move = (tm, dx, dy)
+    cal = LatencyCalibration.read(lat_path)
+    n_arms = DEPLOY_TASKS[task].n_arms
+    if policy == "scripted":
+        runner: ScriptedRunner | object = ScriptedRunner()
+    else:
+        from deploy.learned import LearnedRunner
+
+        if not Path(policy).is_dir():
+            typer.echo(f"error: --policy {policy!r} is neither 'scripted' nor a checkpoint directory", err=True)
+            raise typer.Exit(2)
+        runner = LearnedRunner(policy)
+    cfg = RolloutConfig(task=task, robot=robot, latency_matching=not no_latency_matching, speed=speed,
+                        steps_per_inference=steps_per_inference, inference_s=inference_s, base_move=move, seed=seed)
+    from tqdm import tqdm
+
+    bar = tqdm(total=episodes, desc=f"{task} on {robot}", unit="episode")
+    ok = 0
+
+    def progress(e: int, row: dict[str, object]) -> None:
+        nonlocal ok
+        ok += bool(row["success"])
+        bar.update(1)
+        bar.set_postfix(success=f"{ok}/{e + 1}")
+        if not row["success"]:
+            tqdm.write(f"episode {e}: failed: {row['detail']}" + (f" (stopped: {row['stop_reason']})"
+                                                                  if row["stop_reason"] else ""))
+
+    results = run_evaluation(cfg, episodes, [cal] * n_arms, runner, out=out, videos=videos,  # type: ignore[arg-type]
+                             progress=progress)
+    bar.close()
+    rows = [r.row for r in results]
+    typer.echo(success_table(rows))
+    if out is not None:
+        path = write_table_atomic(results_table(rows), Path(out) / "results.parquet")
+        lm = "latency matching" if cfg.latency_matching else "no latency matching"
+        plot = joint_velocity_plot([(f"{task}, {robot}, {lm}, episode 0", results[0].t, results[0].qd,
+                                     results[0].qd_max)], Path(out) / "joint_velocity.png")
+        typer.echo(f"wrote {path}, {plot}" + (f" and {min(videos, episodes)} video(s) under {Path(out) / 'videos'}"
+                                              if videos else ""))

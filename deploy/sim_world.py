@@ -19,6 +19,7 @@ Time: every arm's clock ticks together; ``sleep`` on any arm (or on the world) s
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -121,11 +122,13 @@ class SimWorld:
                 T = arm.T_world_base
                 frame = spec.worldbody.add_frame(pos=T[:3, 3].tolist(),
                                                  quat=Rotation.from_matrix(T[:3, :3]).as_quat(scalar_first=True).tolist())
-                spec.attach(a, frame=frame, prefix=f"arm{i}/")
+                with warnings.catch_warnings():  # the arm's meshes are files of its package, not in-memory assets
+                    warnings.filterwarnings("ignore", message="Attaching a child without asset dict")
+                    spec.attach(a, frame=frame, prefix=f"arm{i}/")
                 self._roots.append([f"arm{i}/{r}" for r in roots])
-            pos = np.array([1.05, -1.15, 0.85])
+            pos = np.array([1.35, -0.55, 0.75])
             spec.worldbody.add_camera(name=OVERVIEW_CAMERA, pos=pos.tolist(),
-                                      xyaxes=look_at_xyaxes(pos, np.array([0.0, 0.1, 0.05])), fovy=50)
+                                      xyaxes=look_at_xyaxes(pos, np.array([0.0, 0.15, -0.1])), fovy=55)
 
         self.world = VirtualWorld(task, len(self.arms), hw.tags, self.gripper_model, seed, face, extend=add_arms)
         self.model, self.data = self.world.model, self.world.data

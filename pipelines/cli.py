@@ -92,9 +92,10 @@ def dataset(
 
 
 def _register() -> None:
-    from deploy.cli import calibrate_latency_command
+    from deploy.cli import calibrate_latency_command, deploy_command
 
     app.command("calibrate-latency")(calibrate_latency_command)
+    app.command("deploy")(deploy_command)
 
 
 _register()
