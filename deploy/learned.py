@@ -1,0 +1,290 @@
+"""A trained Diffusion Policy checkpoint (:mod:`umi_ops.policy`) as a deployment policy.
+
+:class:`LearnedRunner` loads a checkpoint folder (``model.safetensors`` + ``config.json`` written by
+:func:`umi_ops.policy.train.train`) and the training dataset's ``dataset_info.json`` it names, and turns each
+:class:`deploy.controller.Observation` into the model's input exactly as :class:`umi_ops.policy.data.PolicyDataset`
+built it from the dataset:
+
+- images: per camera (``camera_keys``, camera ``i`` = robot ``i``'s wrist) the ``To`` raw fisheye frames
+  (H, W, 3) uint8 RGB, centre-cropped and resized (:class:`umi_ops.datasets.images.CropResize`), mirror-swapped
+  when the dataset was, then (n_cams, To, 3, h, w) uint8, as the dataset build wrote them;
+- low-dim: :func:`umi_ops.policy.representation.obs_lowdim` of the observation's TCP poses and widths, with
+  the episode start (the TCP pose at the episode's first observation) for the ``wrt_start`` rotation.
+
+Observation steps are ``down_sample_steps / fps`` seconds apart (the dataset's step rate), and the simulated
+wrist camera renders at the size of the dataset's source videos (:attr:`LearnedRunner.wrist_size`), so the
+crop sees the same field of view the demonstrations did. The predicted action (Ta, 10 * n_robots) becomes an
+:class:`deploy.controller.ActionChunk` in the checkpoint's action representation; the controller spaces its
+steps ``RolloutConfig.policy_dt / speed`` apart, which should be the dataset's step spacing (a warning says
+when it is not).
+
+The source video size is not recorded in ``dataset_info.json`` nor in the checkpoint: it is read from the
+data root's ``videos`` tables (``artifacts/video_timestamps/<scene>/videos.parquet``, demo videos of the
+dataset's scenes), else from virtual sessions' ``sessions/<scene>/ground_truth/session.json``; give
+``wrist_size`` to override.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+from numpy.typing import NDArray
+
+from deploy.controller import ActionChunk, Observation
+from deploy.evaluation import PolicyRunner, RolloutConfig
+from deploy.sim_world import SimWorld
+from deploy.tasks import DeployTask
+from umi_ops.datasets.images import CropResize, mirror_masks, mirror_swap
+from umi_ops.policy.checkpoint import load_policy, read_checkpoint_config
+from umi_ops.policy.representation import ActionRepr, check_repr, layout, obs_lowdim
+
+__all__ = ["LearnedPolicy", "LearnedRunner", "source_video_size"]
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+Image = NDArray[np.uint8]
+DATASET_INFO = "dataset_info.json"
+
+
+class _ImagePrep:
+    """Raw frame (H, W, 3) uint8 -> training image (h, w, 3) uint8: the dataset build's crop + resize, then
+    its mirror swap when on (the same steps as :func:`umi_ops.datasets.build_dataset`)."""
+
+    def __init__(self, out_w: int, out_h: int, swap: bool, polygons: Sequence[Any] | None) -> None:
+        self.out = (out_w, out_h)
+        self._transforms: dict[tuple[int, int], CropResize] = {}
+        self._masks = (mirror_masks(out_h, out_w, None if polygons is None else
+                                    [np.asarray(p, dtype=np.float64) for p in polygons]) if swap else None)
+
+    def __call__(self, frame: Image) -> Image:
+        h, w = frame.shape[:2]
+        tf = self._transforms.get((w, h))
+        if tf is None:
+            tf = self._transforms[(w, h)] = CropResize(w, h, *self.out)
+        img = tf(np.ascontiguousarray(frame, dtype=np.uint8))
+        return mirror_swap(img, *self._masks) if self._masks is not None else img
+
+
+def _data_root(dataset_dir: Path) -> Path | None:
+    """The data root above a dataset folder: the first ancestor holding ``artifacts/video_timestamps``
+    (``$UMI_DATA/artifacts/training_dataset/<name>`` -> ``$UMI_DATA``) or ``sessions``."""
+    for p in (dataset_dir, *dataset_dir.parents):
+        if (p / "artifacts" / "video_timestamps").is_dir() or (p / "sessions").is_dir():
+            return p
+    return None
+
+
+def _dataset_scenes(dataset_dir: Path, info: dict[str, Any]) -> list[str]:
+    eps = dataset_dir / "episodes.parquet"
+    scenes: set[str] = set()
+    if eps.is_file():
+        scenes = {str(s) for s in pq.read_table(eps, columns=["scene"]).column("scene").to_pylist() if s}
+    if not scenes:  # episode ids are "<scene>/<demo>-<k>"
+        scenes = {str(e).split("/")[0] for e in info.get("episode_ids", []) if "/" in str(e)}
+    return sorted(scenes)
+
+
+def source_video_size(dataset_dir: Path | str, info: dict[str, Any] | None = None) -> tuple[int, int]:
+    """(width, height) of the demo videos a training dataset's images were cropped from.
+
+    Read from the data root's ``videos`` tables (demo videos of the dataset's scenes), else from virtual
+    sessions' manifests (``resolution``). Raises ValueError when nothing says, or when the videos differ
+    in size (one simulated wrist camera cannot reproduce two)."""
+    dataset_dir = Path(dataset_dir)
+    if info is None:
+        info = json.loads((dataset_dir / DATASET_INFO).read_text())
+    root = _data_root(dataset_dir.resolve())
+    scenes = _dataset_scenes(dataset_dir, info)
+    looked: list[str] = []
+    sizes: dict[tuple[int, int], str] = {}
+    if root is not None:
+        for scene in scenes:
+            table = root / "artifacts" / "video_timestamps" / scene / "videos.parquet"
+            manifest = root / "sessions" / scene / "ground_truth" / "session.json"
+            looked += [str(table), str(manifest)]
+            found: set[tuple[int, int]] = set()
+            if table.is_file():
+                t = pq.read_table(table, columns=["role", "width", "height"]).to_pylist()
+                found = {(int(r["width"]), int(r["height"])) for r in t
+                         if r["role"] == "demo" and r["width"] and r["height"]}
+            if not found and manifest.is_file():
+                res = json.loads(manifest.read_text()).get("resolution")
+                if res:
+                    found = {(int(res[0]), int(res[1]))}
+            for s in found:
+                sizes.setdefault(s, scene)
+    if len(sizes) == 1:
+        return next(iter(sizes))
+    if sizes:
+        seen = ", ".join(f"{w}x{h} in {sc}" for (w, h), sc in sizes.items())
+        raise ValueError(f"{dataset_dir}: the demo videos differ in size ({seen}); one wrist camera size cannot "
+                         "match them all: give wrist_size")
+    where = ", ".join(looked) if looked else (f"no data root above {dataset_dir} (a folder with "
+                                              "artifacts/video_timestamps or sessions)" if root is None
+                                              else f"no scene listed in {dataset_dir / 'episodes.parquet'}")
+    raise ValueError(f"{dataset_dir}: the source video size is not recorded in {DATASET_INFO}, and no demo video "
+                     f"size was found ({where}); give wrist_size=(width, height)")
+
+
+class LearnedPolicy:
+    """One episode of a :class:`LearnedRunner`'s policy: ``Observation -> ActionChunk``.
+
+    Keeps the episode state: the episode start pose (each robot's TCP at the first observation) and the
+    noise generator (seeded per episode, advancing with each inference)."""
+
+    def __init__(self, runner: LearnedRunner, generator: torch.Generator) -> None:
+        self.runner = runner
+        self.generator = generator
+        self.T_world_start: FloatArray | None = None  # (n_robots, 4, 4), set by the first call
+        self.n_calls = 0
+
+    def _check(self, obs: Observation) -> None:
+        r = self.runner
+        if len(obs.robots) != r.n_robots:
+            raise ValueError(f"checkpoint {r.checkpoint_dir}: trained for {r.n_robots} robot(s), the observation "
+                             f"has {len(obs.robots)}")
+        bad = [i for i, ro in enumerate(obs.robots) if len(ro.frames) != r.obs_horizon]
+        if bad:
+            raise ValueError(f"checkpoint {r.checkpoint_dir}: needs {r.obs_horizon} observation steps, robot {bad[0]} "
+                             f"has {len(obs.robots[bad[0]].frames)}")
+
+    def model_input(self, obs: Observation) -> dict[str, torch.Tensor]:
+        """The model's raw input for ``obs``: ``images`` (1, n_cams, To, 3, h, w) uint8 and ``lowdim``
+        (1, To, lowdim_dim) float32 (relative to the episode start once the first call fixed it)."""
+        self._check(obs)
+        r = self.runner
+        cams = []
+        for c, robot in enumerate(r.camera_robots):
+            imgs = []
+            for k, f in enumerate(obs.robots[robot].frames):
+                img = f.get_image()
+                if img is None:
+                    raise ValueError(f"camera {c} (robot {robot}) step {k}: the frame carries no image (the world "
+                                     "renders no wrist images; a learned policy needs them)")
+                imgs.append(r.prep(img).transpose(2, 0, 1))  # (3, h, w)
+            cams.append(np.stack(imgs))  # (To, 3, h, w)
+        images = np.stack(cams)[None]  # (1, n_cams, To, 3, h, w)
+        T = np.stack([ro.T_world_tcp for ro in obs.robots])  # (n_robots, To, 4, 4)
+        w = np.stack([ro.gripper_width for ro in obs.robots])  # (n_robots, To)
+        T_start = None
+        if r.include_wrt_start:
+            T_start = self.T_world_start if self.T_world_start is not None else T[:, -1]
+        lowdim = obs_lowdim(T, w, T_start, r.action_repr).astype(np.float32)[None]  # (1, To, D)
+        return {"images": torch.from_numpy(np.ascontiguousarray(images)), "lowdim": torch.from_numpy(lowdim)}
+
+    def predict(self, obs: Observation) -> FloatArray:
+        """The un-normalized action (Ta, 10 * n_robots) for ``obs`` (advances the episode's noise)."""
+        r = self.runner
+        if self.T_world_start is None:
+            self._check(obs)
+            self.T_world_start = np.stack([ro.T_world_tcp[-1] for ro in obs.robots])
+        inp = self.model_input(obs)
+        with torch.inference_mode():
+            a = r.model.predict_action(inp, generator=self.generator, num_inference_steps=r.num_inference_steps)
+        self.n_calls += 1
+        return np.asarray(a[0].cpu().numpy(), dtype=np.float64)
+
+    def __call__(self, obs: Observation) -> ActionChunk:
+        return ActionChunk.from_policy_action(self.predict(obs), obs, self.runner.action_repr)
+
+
+class LearnedRunner(PolicyRunner):
+    """A checkpoint folder as a :class:`deploy.evaluation.PolicyRunner`.
+
+    ``device``: where the model runs; ``num_inference_steps``: DDIM steps (None: the checkpoint's);
+    ``seed``: with the episode, seeds the diffusion noise (the same seed and episode give the same actions).
+    ``dataset_dir``: the training dataset (None: the one ``config.json`` names); ``wrist_size``: (width, height)
+    of the wrist images (None: the dataset's source video size, :func:`source_video_size`).
+    """
+
+    needs_images = True
+
+    def __init__(self, checkpoint_dir: str | Path, device: str | torch.device = "cpu",
+                 num_inference_steps: int | None = None, seed: int = 0, *,
+                 dataset_dir: str | Path | None = None, wrist_size: tuple[int, int] | None = None) -> None:
+        root = Path(checkpoint_dir)
+        doc = read_checkpoint_config(root)
+        data: dict[str, Any] = doc.get("data") or {}
+        if not data:
+            raise ValueError(f"checkpoint {root}: config.json has no 'data' section (the training dataset's "
+                             "settings); train it with umi_ops.policy.train")
+        self.checkpoint_dir = root
+        self.name = f"learned:{root.resolve().name}"
+        self.model = load_policy(root, device).eval()
+        c = self.model.config
+        self.device = self.model.device
+        self.seed = int(seed)
+        if num_inference_steps is not None and not 1 <= num_inference_steps <= c.num_train_timesteps:
+            raise ValueError(f"num_inference_steps must be in 1..{c.num_train_timesteps}, got {num_inference_steps}")
+        self.num_inference_steps = num_inference_steps
+        self.n_robots = c.n_robots
+        self.n_cameras = c.n_cameras
+        self.obs_horizon = c.obs_horizon
+        self.action_horizon = c.action_horizon
+        self.action_repr: ActionRepr = check_repr(c.action_repr)
+        self.include_wrt_start = bool(data.get("include_wrt_start", True))
+        keys = [str(k) for k in data.get("camera_keys", [f"camera{i}_rgb" for i in range(c.n_cameras)])]
+        if len(keys) != c.n_cameras or not all(k.startswith("camera") and k.endswith("_rgb") and k[6:-4].isdigit()
+                                               for k in keys):
+            raise ValueError(f"checkpoint {root}: camera_keys {keys} do not name the policy's {c.n_cameras} "
+                             "camera(s) as camera<i>_rgb")
+        self.camera_robots = [int(k[6:-4]) for k in keys]  # camera c is robot camera_robots[c]'s wrist camera
+        if any(i >= c.n_robots for i in self.camera_robots):
+            raise ValueError(f"checkpoint {root}: camera_keys {keys} name a camera of no robot ({c.n_robots} robots)")
+        lay = layout(c.n_robots, self.action_repr, self.include_wrt_start)
+        if lay.obs_dim != c.lowdim_dim or lay.action_dim != c.action_dim:
+            raise ValueError(f"checkpoint {root}: the policy's lowdim/action dims {c.lowdim_dim}/{c.action_dim} do "
+                             f"not match the layout of {c.n_robots} robot(s) ({lay.obs_dim}/{lay.action_dim})")
+
+        ds_dir = Path(dataset_dir) if dataset_dir is not None else Path(str(data.get("dataset", "")))
+        info_path = ds_dir / DATASET_INFO
+        if not info_path.is_file():
+            raise FileNotFoundError(f"checkpoint {root}: the training dataset's {info_path} is missing (how its "
+                                    "images were cropped and mirror-swapped); give dataset_dir")
+        info: dict[str, Any] = json.loads(info_path.read_text())
+        self.dataset_dir = ds_dir
+        build = info.get("config", {})
+        h, w = (int(v) for v in data.get("image_hw", info["image_size"]))
+        if (int(build.get("image_height", h)), int(build.get("image_width", w))) != (h, w):
+            raise ValueError(f"checkpoint {root}: trained on {h}x{w} images, {info_path} says "
+                             f"{build.get('image_height')}x{build.get('image_width')}")
+        self.image_hw = (h, w)
+        self.mirror_swap = bool(build.get("mirror_swap", False))
+        self.prep = _ImagePrep(w, h, self.mirror_swap, build.get("mirror_polygons"))
+
+        fps = data.get("fps") or info.get("fps")
+        if not fps or float(fps) <= 0:
+            raise ValueError(f"checkpoint {root}: no step rate (fps) in its config.json nor in {info_path}")
+        self.fps = float(fps)
+        self.down_sample_steps = int(data.get("down_sample_steps", 1))
+        self.obs_dt = self.down_sample_steps / self.fps  # s between observation (and action) steps
+        self.wrist_size = ((int(wrist_size[0]), int(wrist_size[1])) if wrist_size is not None
+                           else source_video_size(ds_dir, info))
+
+    def _episode_seed(self, world: SimWorld) -> int:
+        """Noise seed of one episode: from ``seed`` and the episode's seed, which
+        :func:`deploy.evaluation.run_episode` gives arm 0's simulated latencies."""
+        return int(np.random.SeedSequence([self.seed, int(world.arms[0].latencies.seed)]).generate_state(1)[0])
+
+    def make(self, task: DeployTask, world: SimWorld, cfg: RolloutConfig) -> tuple[LearnedPolicy, Callable[[], float]]:
+        if self.n_robots != task.n_arms or self.n_cameras != task.n_arms:
+            raise ValueError(f"checkpoint {self.checkpoint_dir}: trained for {self.n_robots} robot(s) with "
+                             f"{self.n_cameras} camera(s), but task {task.name!r} has {task.n_arms} arm(s)")
+        if abs(cfg.policy_dt - self.obs_dt) > 1e-6 * self.obs_dt:
+            log.warning("%s: actions are %.4f s apart in the dataset, the rollout spaces them policy_dt = %.4f s "
+                        "(at speed 1)", self.name, self.obs_dt, cfg.policy_dt)
+        if cfg.steps_per_inference > self.action_horizon:
+            log.warning("%s: steps_per_inference %d exceeds the predicted %d steps; the arm holds the last one",
+                        self.name, cfg.steps_per_inference, self.action_horizon)
+        self.model.eval()  # centre crop, no augmentation
+        gen = torch.Generator(device=self.device).manual_seed(self._episode_seed(world))
+        policy = LearnedPolicy(self, gen)
+        limit = task.max_duration_s / cfg.run_speed
+        return policy, lambda: limit
