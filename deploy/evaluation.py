@@ -274,3 +274,60 @@ def run_evaluation(cfg: RolloutConfig, episodes: int, calibrations: list[Latency
         if progress is not None:
             progress(e, r.row)
     return results
+
+
+def latency_for(robot: str, root: str | Path | None = None, calibrate_missing: bool = True,
+                log_fn: Callable[[str], None] = log.info) -> LatencyCalibration:
+    """The robot's latency file ($UMI_DATA/calibration/latency_<robot>.json); with ``calibrate_missing``, a
+    missing one is measured on the simulated arm first (:func:`deploy.latency.calibrate_latency`) and written."""
+    from deploy.latency import calibrate_latency, default_latency_path
+    from deploy.sim_arm import SimArm
+
+    path = default_latency_path(robot, root)
+    if path.exists():
+        return LatencyCalibration.read(path)
+    if not calibrate_missing:
+        raise FileNotFoundError(f"{path}: no latency file; run `umi calibrate-latency --robot {robot}`")
+    arm = SimArm(SimArmConfig(robot=robot), SimLatencies())
+    arm.connect()
+    try:
+        cal = calibrate_latency(arm)
+    finally:
+        arm.close()
+    cal.write(path)
+    log_fn(f"measured the {robot} latencies (no {path} yet): arm {cal.arm_s * 1000:.1f} ms, gripper "
+           f"{cal.gripper_s * 1000:.1f} ms, camera {cal.camera_s * 1000:.1f} ms -> {path}")
+    return cal
+
+
+def evaluate_policy(policy: str, robots: list[str], task: str, episodes: int, out: Path,
+                    root: str | Path | None = None, latency_matching: bool = True, speed: float | None = None,
+                    seed: int = 0, videos: int = 1,
+                    progress: Callable[[str, int, dict[str, Any]], None] | None = None) -> list[EpisodeResult]:
+    """``episodes`` episodes of ``task`` per robot with one policy ("scripted" or a checkpoint directory); writes
+    ``out/results.parquet``, the videos and ``out/joint_velocity_<robot>.png``."""
+    from deploy.pictures import joint_velocity_plot
+    from umi_ops.artifacts import write_table_atomic
+
+    if policy == "scripted":
+        runner: PolicyRunner = ScriptedRunner()
+    else:
+        from deploy.learned import LearnedRunner
+
+        runner = LearnedRunner(policy)
+    n_arms = get_deploy_task(task).n_arms
+    results: list[EpisodeResult] = []
+    for robot in robots:
+        cal = latency_for(robot, root)
+        cfg = RolloutConfig(task=task, robot=robot, policy=policy, latency_matching=latency_matching, speed=speed,
+                            seed=seed)
+        def each(e: int, row: dict[str, Any], robot: str = robot) -> None:
+            if progress is not None:
+                progress(robot, e, row)
+
+        res = run_evaluation(cfg, episodes, [cal] * n_arms, runner, out=out, videos=videos, progress=each)
+        joint_velocity_plot([(f"{task}, {robot}, {runner.name}, episode 0", res[0].t, res[0].qd, res[0].qd_max)],
+                            Path(out) / f"joint_velocity_{robot}.png")
+        results += res
+    write_table_atomic(results_table([r.row for r in results]), Path(out) / "results.parquet")
+    return results

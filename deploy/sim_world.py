@@ -118,6 +118,8 @@ class SimWorld:
                 a = build_arm_spec(arm.robot, visuals=True, with_gripper=False)
                 for g in a.geoms:
                     g.contype, g.conaffinity = 0, 0
+                a.option.integrator = spec.option.integrator  # the scene's options stay (no attach conflict)
+                a.option.timestep = spec.option.timestep
                 roots = [b.name for b in a.worldbody.bodies]
                 T = arm.T_world_base
                 frame = spec.worldbody.add_frame(pos=T[:3, 3].tolist(),

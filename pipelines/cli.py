@@ -91,6 +91,40 @@ def dataset(
                f"-> {out} (run {res.run_id})")
 
 
+@app.command("evaluate")
+def evaluate(
+    checkpoint: Annotated[str, typer.Option(help="Checkpoint folder under $UMI_DATA/checkpoints/, or 'scripted'.")]
+    = "default",
+    task: Annotated[str, typer.Option(help="cup_arrangement or dynamic_toss.")] = "cup_arrangement",
+    robot: Annotated[list[str] | None, typer.Option("--robot", help="A simulated arm (repeat; default ur5e and "
+                                                    "franka).")] = None,
+    episodes: Annotated[int, typer.Option(min=1, help="Seeded episodes per robot.")] = 5,
+    no_latency_matching: Annotated[bool, typer.Option("--no-latency-matching", help="The ablation.")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of the episodes' initial states.")] = 0,
+    root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+) -> None:
+    """Materialize policy_evaluation through Dagster: the checkpoint on every robot, then the success table."""
+    import os
+
+    r = data_root(root)
+    os.environ["UMI_DATA"] = str(r.resolve())
+    from pipelines.run import instance_for, materialize_asset_job
+
+    cfg = {"checkpoint": checkpoint, "task": task, "robots": list(robot or ["ur5e", "franka"]), "episodes": episodes,
+           "latency_matching": not no_latency_matching, "seed": seed}
+    res = materialize_asset_job(instance_for(r), "evaluation_job", "policy_evaluation", cfg)
+    if not res.success:
+        typer.echo(f"evaluation FAILED: {'; '.join(res.failed_steps)} (run {res.run_id})", err=True)
+        raise typer.Exit(1)
+    import pyarrow.parquet as pq
+
+    from deploy.evaluation import success_table
+
+    out = r / "artifacts" / "policy_evaluation" / checkpoint
+    typer.echo(success_table(pq.read_table(out / "results.parquet").to_pylist()))
+    typer.echo(f"results, videos and joint-velocity plots in {out} (run {res.run_id})")
+
+
 def _register() -> None:
     from deploy.cli import calibrate_latency_command, deploy_command
 

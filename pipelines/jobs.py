@@ -18,3 +18,7 @@ training_job = define_asset_job(
     "training_job", selection=AssetSelection.groups("training"),
     description="Train (or resume) the Diffusion Policy on the training dataset (never automatic).",
 )
+evaluation_job = define_asset_job(
+    "evaluation_job", selection=AssetSelection.groups("evaluation"),
+    description="Deploy the latest checkpoint closed-loop on the simulated arms and record the success table.",
+)

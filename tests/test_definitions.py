@@ -36,7 +36,8 @@ def test_workspace_loads_with_the_dagster_cli(tmp_path) -> None:
 
 
 def test_definitions_hold_jobs_sensors_and_checks() -> None:
-    assert {j.name for j in defs.resolve_all_job_defs()} >= {"scene_job", "catalog_job", "dataset_job", "training_job"}
+    assert {j.name for j in defs.resolve_all_job_defs()} >= {"scene_job", "catalog_job", "dataset_job", "training_job",
+                                                               "evaluation_job"}
     assert {s.name for s in defs.sensors or []} == {"scene_folder_sensor", "catalog_after_scene_run",
                                                       "dataset_automation"}
     checks = {k.name for k in defs.resolve_asset_graph().asset_check_keys}
