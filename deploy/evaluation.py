@@ -120,26 +120,39 @@ def episode_seed(seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 
 
-def run_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCalibration], runner: PolicyRunner,
-                video: Path | None = None) -> EpisodeResult:
-    """Run episode ``episode`` (seeded from ``cfg.seed``) and check it."""
+def setup_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCalibration], runner: PolicyRunner,
+                  render: bool = False) -> tuple[SimWorld, LatencyMatchedController]:
+    """The episode's world (objects at their seeded initial state, arms at the start pose) and its controller."""
     task = cfg.task_def
     s = episode_seed(cfg.seed, episode)
     rng = np.random.default_rng(s)
-    speed = cfg.run_speed
     arm_cfgs = [SimArmConfig(robot=cfg.robot, placement=task.placement(cfg.robot, i), control_hz=cfg.control_hz)
                 for i in range(task.n_arms)]
     lats = [replace(cfg.latencies, seed=s + i) for i in range(task.n_arms)]
     wrist = runner.wrist_size or cfg.wrist_size
     world = SimWorld(task.sim_task, task.grippables, arm_cfgs, lats, seed=cfg.seed,
-                     wrist_size=wrist if (runner.needs_images or video is not None) else None)
+                     wrist_size=wrist if (runner.needs_images or render) else None)
     try:
         for i, arm in enumerate(world.arms):
             arm.teleport(task.start_pose(i))
         world.reset(task.sample_objects(rng))
-        ctl = LatencyMatchedController(world.arms, world.arms, calibrations, ControllerConfig(
-            policy_dt=cfg.policy_dt, speed=speed, obs_horizon=runner.obs_horizon, obs_dt=runner.obs_dt,
-            latency_matching=cfg.latency_matching, safety=task.safety))
+    except Exception:
+        world.close()
+        raise
+    ctl = LatencyMatchedController(world.arms, world.arms, calibrations, ControllerConfig(
+        policy_dt=cfg.policy_dt, speed=cfg.run_speed, obs_horizon=runner.obs_horizon, obs_dt=runner.obs_dt,
+        latency_matching=cfg.latency_matching, safety=task.safety))
+    return world, ctl
+
+
+def run_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCalibration], runner: PolicyRunner,
+                video: Path | None = None) -> EpisodeResult:
+    """Run episode ``episode`` (seeded from ``cfg.seed``) and check it."""
+    task = cfg.task_def
+    s = episode_seed(cfg.seed, episode)
+    speed = cfg.run_speed
+    world, ctl = setup_episode(cfg, episode, calibrations, runner, render=video is not None)
+    try:
         policy, duration = runner.make(task, world, cfg)
         writer = _VideoWriter(video, cfg.video_fps) if video is not None else None
         world.sleep(0.3)  # the first frames arrive

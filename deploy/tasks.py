@@ -113,8 +113,9 @@ class CupArrangementTask:
         return key(np.array([0.02, -0.12, 0.22]), 0.25, 0.75, 0.07).T
 
     def sample_objects(self, rng: np.random.Generator) -> dict[str, FloatArray]:
-        cup_xy = np.array([rng.uniform(-0.2, -0.06), rng.uniform(0.0, 0.14)])
-        saucer_xy = np.array([rng.uniform(0.1, 0.2), rng.uniform(-0.02, 0.12)])
+        # the demonstrations' ranges (umi_ops.sim.tasks.cup_arrangement) where both arms reach comfortably
+        cup_xy = np.array([rng.uniform(-0.22, -0.1), rng.uniform(0.04, 0.16)])
+        saucer_xy = np.array([rng.uniform(0.12, 0.22), rng.uniform(0.02, 0.14)])
         psi = rng.uniform(-math.pi, math.pi)
         return {"cup": se3.make_T(Rotation.from_euler("z", psi), np.array([*cup_xy, 0.0])),
                 "saucer": se3.translation(float(saucer_xy[0]), float(saucer_xy[1]), 0.0)}
