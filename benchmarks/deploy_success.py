@@ -21,7 +21,7 @@ from deploy.sim_arm import SimArm, SimArmConfig, SimLatencies
 from umi_ops.artifacts import write_table_atomic
 
 RUNS = ("cup_arrangement:ur5e:on", "cup_arrangement:franka:on", "dynamic_toss:ur5e:on", "dynamic_toss:ur5e:off",
-        "dynamic_toss:franka:on", "dynamic_toss:franka:off")
+        "dynamic_toss:franka:on", "dynamic_toss:franka:off", "box_lift:ur5e:on", "box_lift:franka:on")
 OUT = Path(__file__).parent / "out"
 
 
@@ -39,8 +39,8 @@ def main() -> None:
             arm.connect()
             cals[robot] = calibrate_latency(arm, config=CalibrationConfig(duration_s=6.0))
         t0 = time.perf_counter()
-        res = run_evaluation(RolloutConfig(task=task, robot=robot, latency_matching=lm == "on"), args.episodes,
-                             [cals[robot]], ScriptedRunner())
+        cfg = RolloutConfig(task=task, robot=robot, latency_matching=lm == "on")
+        res = run_evaluation(cfg, args.episodes, [cals[robot]] * cfg.task_def.n_arms, ScriptedRunner())
         wall = time.perf_counter() - t0
         rows += [r.row for r in res]
         sim_s = sum(r.row["duration_s"] for r in res)

@@ -195,7 +195,7 @@ def run_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCali
             if writer is not None:
                 writer.add(world)
             world.sleep(1.0 / cfg.video_fps)
-        outcome = task.evaluate(world.object_poses(), world.held())
+        outcome = task.evaluate(world)
         if writer is not None:
             writer.close()
         t, _, _, q = world.arms[0].truth()

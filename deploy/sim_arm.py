@@ -264,17 +264,32 @@ class SimArm:
 
     # --- simulator only: fault injection and ground truth (never used by the controller) ----------------
     def teleport(self, T_world_tcp: FloatArray, iters: int = 300, tol: float = 1e-4) -> float:
-        """Put the arm at rest at the joints that reach ``T_world_tcp`` (IK from the rest pose); the set-up
-        before an episode. Returns the remaining position error (m); raises ValueError if above 1 mm."""
+        """Put the arm at rest at the joints that reach ``T_world_tcp`` (IK from the rest pose, then from the
+        robot's further IK seeds until one converges); the set-up before an episode. Returns the remaining
+        position error (m); raises ValueError if above 1 mm."""
         self._require()
-        q = self._q_rest.copy()
         T = np.asarray(T_world_tcp, dtype=np.float64)
-        for _ in range(iters):
-            self.q = q
-            q = self._solve_ik(T)
-            self._set_q(self._ik, q)
-            if np.linalg.norm(self._tcp(self._ik)[:3, 3] - T[:3, 3]) < tol:
+        best: tuple[float, FloatArray] | None = None
+        for seed in (self._q_rest, *(np.array(s, dtype=np.float64) for s in self.spec.ik_seeds)):
+            q = seed.copy()
+            for _ in range(iters):
+                self.q = q
+                q = self._solve_ik(T)
+                self._set_q(self._ik, q)
+                e = float(np.linalg.norm(self._tcp(self._ik)[:3, 3] - T[:3, 3]))
+                if e < tol:
+                    break
+            if best is None or e < best[0]:
+                best = (e, q.copy())
+            if e < tol:
                 break
+        assert best is not None
+        q = best[1]
+        # the same pose with every joint as near its rest angle as a whole turn allows (IK drifts by turns)
+        turns = np.round((q - self._q_rest) / (2 * np.pi))
+        q_near = q - 2 * np.pi * turns
+        ok = (q_near >= self._q_min) & (q_near <= self._q_max)
+        q = np.where(ok, q_near, q)
         self.q, self.v, self._q_des_prev = q.copy(), np.zeros_like(q), q.copy()
         self._set_q(self.data, self.q)
         err = float(np.linalg.norm(self._tcp(self.data)[:3, 3] - T[:3, 3]))

@@ -145,7 +145,9 @@ class SimWorld:
                             for i, a in enumerate(self.arms)]
         self._root_ids = [[m.body(n).id for n in names] for names in self._roots]
         self.T_true_believed = [np.eye(4) for _ in self.arms]
-        self._held: dict[str, tuple[int, FloatArray]] = {}
+        self._held: dict[str, tuple[int, FloatArray]] = {}  # object -> (the arm it moves with, its pose in that TCP)
+        self._gripping: set[tuple[str, int]] = set()  # (object, arm) closed on it now
+        self.gripped: dict[str, set[int]] = {}  # object -> every arm that closed on it this episode
         self._T_tcp_prev: list[FloatArray] = []
         self.events: list[tuple[float, str]] = []  # (time, what happened): grasps and releases
         self._renderers: dict[int, object] = {}
@@ -159,7 +161,10 @@ class SimWorld:
     def reset(self, objects: dict[str, FloatArray]) -> None:
         """Place the task objects (world poses) and pose every arm's gripper and links where the arm is."""
         self.world.reset(objects)
+        self.initial_objects = {n: np.array(T, dtype=np.float64) for n, T in objects.items()}
         self._held.clear()
+        self._gripping.clear()
+        self.gripped.clear()
         self._T_tcp_prev = [self.true_tcp(i) for i in range(len(self.arms))]
         self._pose_arms()
         mujoco.mj_forward(self.model, self.data)
@@ -242,12 +247,18 @@ class SimWorld:
                     self.world.set_object_velocity(name, v, omega)
                     self.events.append((now, f"arm {i} released {name} at {np.linalg.norm(v):.2f} m/s"))
             for name, g in self.grippables.items():
-                if name in self._held or a.width > g.grip_width + g.close_tol:
+                if a.width > g.grip_width + g.close_tol:
+                    self._gripping.discard((name, i))
+                    continue
+                if (name, i) in self._gripping:
                     continue
                 T_obj = self.world.object_pose(name)
                 p = se3.transform_points(se3.inv(T_obj), T_tcp[:3, 3][None])[0]
                 if _segment_distance(p, np.array(g.p0), np.array(g.p1)) <= g.reach_tol:
-                    self._held[name] = (i, se3.inv(T_tcp) @ T_obj)
+                    self._gripping.add((name, i))
+                    self.gripped.setdefault(name, set()).add(i)
+                    if name not in self._held:  # a second gripper on a held object co-holds it
+                        self._held[name] = (i, se3.inv(T_tcp) @ T_obj)
                     self.events.append((now, f"arm {i} grasped {name}"))
 
     # --- cameras --------------------------------------------------------------------------------------------

@@ -92,3 +92,13 @@ def test_moving_the_base_mid_episode_does_not_change_the_outcome(calibrations: d
     fixed = run_episode(RolloutConfig(task="cup_arrangement", robot="ur5e", base_move=move, anchor="first"), 0, cal,
                         ScriptedRunner())
     assert not fixed.row["success"]
+
+
+@pytest.mark.parametrize("robot", ROBOT_NAMES)
+def test_scripted_box_lift_on_two_arms(robot: str, calibrations: dict[str, LatencyCalibration]) -> None:
+    """The two-gripper task of the virtual gripper on two arms: both grippers hold the box (soft-synced
+    cameras, one controller), it is carried to its target and put down level."""
+    r = run_episode(RolloutConfig(task="box_lift", robot=robot), 0, [calibrations[robot]] * 2, ScriptedRunner())
+    assert r.row["success"], r.row["detail"]
+    assert {e for _, e in r.events if "grasped" in e} == {"arm 0 grasped box", "arm 1 grasped box"}
+    assert r.row["safety_events"] == 0
