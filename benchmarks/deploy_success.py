@@ -3,7 +3,7 @@
 Runs N seeded episodes per (task, robot, latency matching) through the latency-matched controller, prints
 the success table, and writes ``benchmarks/out/deploy_success.parquet`` plus the joint-velocity figure of
 episode 0 with and without latency matching (``benchmarks/out/toss_joint_velocity.png``), and a line per
-run with the jitter (mean |jerk| of the joints).
+run with its jitter (joint direction reversals per second in episode 0).
 
     .venv/bin/python benchmarks/deploy_success.py [--episodes 20] [--only cup_arrangement:ur5e:on ...]
 """
@@ -46,7 +46,8 @@ def main() -> None:
         sim_s = sum(r.row["duration_s"] for r in res)
         print(f"{spec}: {sum(r.row['success'] for r in res)}/{len(res)} episodes, "
               f"{sum(r.row['objects_success'] for r in res)}/{sum(r.row['objects_total'] for r in res)} objects, "
-              f"jitter {jitter(res[0].qd, res[0].t):.0f} rad/s^3, {wall:.0f} s wall for {sim_s:.0f} s simulated",
+              f"{jitter(res[0].qd, res[0].t, res[0].qd_max):.2f} joint reversals/s in episode 0, "
+              f"{wall:.0f} s wall for {sim_s:.0f} s simulated",
               flush=True)
         if task == "dynamic_toss" and robot == "ur5e":
             panels.append((f"{task}, {robot}, latency matching {lm}, episode 0", res[0].t, res[0].qd, res[0].qd_max))

@@ -46,10 +46,17 @@ def joint_velocity_plot(panels: Sequence[tuple[str, FloatArray, FloatArray, Floa
     return path
 
 
-def jitter(qd: FloatArray, t: FloatArray) -> float:
-    """Mean absolute joint acceleration change (rad/s^3): how jerky a run was (higher = more jitter)."""
+def jitter(qd: FloatArray, t: FloatArray, qd_max: FloatArray, floor: float = 0.03, smooth_s: float = 0.05) -> float:
+    """Joint direction reversals per second, summed over the joints: how often a joint's velocity (smoothed
+    over ``smooth_s``) changes sign while moving faster than ``floor`` of its limit. A smooth motion reverses a
+    few times per move; a jittery one (the paper's figure without latency matching) many more."""
     if len(t) < 3:
         return 0.0
-    dt = float(np.median(np.diff(t)))
-    acc = np.diff(qd, axis=0) / dt
-    return float(np.mean(np.abs(np.diff(acc, axis=0)) / dt))
+    k = max(1, round(smooth_s / float(np.median(np.diff(t)))))
+    kernel = np.ones(k) / k
+    total = 0
+    for j in range(qd.shape[1]):
+        v = np.convolve(qd[:, j], kernel, mode="same") / float(qd_max[j])
+        moving = v[np.abs(v) > floor]
+        total += int(np.count_nonzero(np.diff(np.sign(moving)) != 0))
+    return total / float(t[-1] - t[0])
