@@ -9,10 +9,11 @@ to the first's by nearest capture time (soft sync). The policy turns it into an 
 drops those whose send time is already past.
 
 Safety, each with a logged :class:`SafetyEvent` and never a bad command sent: non-finite or non-rotation
-targets stop the arms; positions outside the workspace box are clamped into it, widths into
-``[0, max_width]``; a chunk whose TCP would move faster than ``max_tcp_speed`` / ``max_rot_speed``
-(from the measured pose, or between its own steps) is rejected; stale observations (no new camera frame
-or state for longer than a threshold) stop the arms.
+targets stop the arms; positions outside the workspace box are clamped into it (its floor keeps the TCP
+above the table), widths into ``[0, max_width]``; a chunk whose TCP would move faster than
+``max_tcp_speed`` / ``max_rot_speed`` (from the measured pose, or between its own steps) is rejected, and
+so is a two-arm chunk that brings the TCPs within ``min_tcp_distance``; stale observations (no new camera
+frame or state for longer than a threshold) stop the arms.
 
 With ``latency_matching=False`` (the ablation) the latencies are taken as zero: observations are stamped
 with their receive times and targets are sent for the time the policy meant.
@@ -60,12 +61,14 @@ class SafetyConfig:
     max_width: float = 0.08
     stale_camera_s: float = 0.5
     stale_state_s: float = 0.1
+    min_tcp_distance: float = 0.12  # two arms: chunks that bring the TCPs closer than this are rejected
 
     def __post_init__(self) -> None:
         if not all(lo < hi for lo, hi in zip(self.workspace_lo, self.workspace_hi, strict=True)):
             raise ValueError(f"workspace_lo must be below workspace_hi on every axis, got {self.workspace_lo}, "
                              f"{self.workspace_hi}")
-        for name in ("max_tcp_speed", "max_rot_speed", "max_width", "stale_camera_s", "stale_state_s"):
+        for name in ("max_tcp_speed", "max_rot_speed", "max_width", "stale_camera_s", "stale_state_s",
+                     "min_tcp_distance"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
@@ -142,7 +145,8 @@ class ActionChunk:
 
 Policy = Callable[[Observation], ActionChunk]
 
-EventKind = Literal["non_finite", "workspace", "width", "speed", "stale_actions", "stale_camera", "stale_state"]
+EventKind = Literal["non_finite", "workspace", "width", "speed", "arm_arm", "stale_actions", "stale_camera",
+                    "stale_state"]
 
 
 @dataclass(frozen=True)
@@ -336,6 +340,14 @@ class LatencyMatchedController:
         t_meant: FloatArray = obs.t + dt_exec * np.arange(T_all.shape[1], dtype=np.float64)  # (Ta,) when each step should take effect
         reports: list[SendReport] = []
         empty = np.zeros(0)
+        if n == 2 and self.stop_reason is None:
+            gap = np.linalg.norm(T_all[0, :, :3, 3] - T_all[1, :, :3, 3], axis=1)
+            if np.any(gap < cfg.safety.min_tcp_distance):
+                k = int(np.argmax(gap < cfg.safety.min_tcp_distance))
+                reason = (f"arms 0 and 1: the TCPs would come within {gap[k] * 1000:.0f} mm of each other at step {k} "
+                          f"(limit {cfg.safety.min_tcp_distance * 1000:.0f} mm); chunk rejected, nothing sent")
+                self._event(None, "arm_arm", "rejected", reason)
+                return [SendReport(i, empty, empty, 0, 0, rejected=reason) for i in range(n)]
         for i, arm in enumerate(self.arms):
             if self.stop_reason is not None:
                 reports.append(SendReport(i, empty, empty, 0, 0, rejected=self.stop_reason))

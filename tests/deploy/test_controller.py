@@ -183,3 +183,21 @@ def test_latencies_come_from_the_latency_file(fake_clock: FakeClock, tmp_path: P
     assert rep.pose_times[-1] == pytest.approx(obs.t + 0.7 - 0.11)
     with pytest.raises(ValueError, match="franka"):
         LatencyMatchedController([arm], [cam], [dataclasses.replace(calibration(), robot="franka")])
+
+
+def test_two_arm_chunk_that_brings_the_tcps_together_is_rejected(fake_clock: FakeClock) -> None:
+    arms = [FakeArm(fake_clock), FakeArm(fake_clock, p0=(-0.1, -0.2, 0.3))]
+    cams = [FakeCamera(fake_clock), FakeCamera(fake_clock)]
+    ctl = LatencyMatchedController(arms, cams, [calibration(), calibration()],
+                                   ControllerConfig(safety=SafetyConfig(max_tcp_speed=5.0, min_tcp_distance=0.1)))
+    obs = ctl.get_obs()
+    t = obs.t + 0.1 * np.arange(8)
+    T = np.stack([np.stack([a.pose(x) for x in t]) for a in arms])
+    w = np.array([[a.width(x) for x in t] for a in arms])
+    T_bad = T.copy()
+    T_bad[1, 5:, :3, 3] = T_bad[0, 5:, :3, 3] + [0.05, 0.0, 0.0]  # arm 1's TCP 5 cm from arm 0's
+    reports = ctl.act(ActionChunk(T_world_tcp=T_bad, width=w), obs)
+    assert all(r.rejected and "within 50 mm of each other at step 5" in r.rejected for r in reports)
+    assert arms[0].poses == [] and arms[1].poses == [] and ctl.events[-1].kind == "arm_arm"
+    ctl.act(ActionChunk(T_world_tcp=T, width=w), obs)  # apart: both go out
+    assert len(arms[0].poses) == 1 and len(arms[1].poses) == 1
