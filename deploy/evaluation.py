@@ -214,6 +214,15 @@ def run_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCali
         world.close()
 
 
+def _error_result(cfg: RolloutConfig, episode: int, runner: PolicyRunner, exc: Exception) -> EpisodeResult:
+    row = {"episode": episode, "robot": cfg.robot, "task": cfg.task, "policy": runner.name,
+           "latency_matching": cfg.latency_matching, "speed": cfg.run_speed, "success": False, "objects_total": 0,
+           "objects_success": 0, "seed": episode_seed(cfg.seed, episode), "detail": "the episode did not run",
+           "stop_reason": f"error: {type(exc).__name__}: {exc}", "safety_events": 0, "duration_s": 0.0}
+    z = np.zeros(0)
+    return EpisodeResult(row=row, t=z, qd=np.zeros((0, 1)), qd_max=np.ones(1), events=[])
+
+
 def results_table(rows: list[dict[str, Any]]) -> pa.Table:
     schema = pa.schema([("episode", pa.int32()), ("robot", pa.string()), ("task", pa.string()),
                         ("policy", pa.string()), ("latency_matching", pa.bool_()), ("speed", pa.float64()),
@@ -282,7 +291,11 @@ def run_evaluation(cfg: RolloutConfig, episodes: int, calibrations: list[Latency
         if out is not None and e < videos:
             lm = "matched" if cfg.latency_matching else "unmatched"
             video = Path(out) / "videos" / f"{cfg.task}_{cfg.robot}_{runner.name}_{lm}_ep{e:03d}.mp4"
-        r = run_episode(cfg, e, calibrations, runner, video)
+        try:
+            r = run_episode(cfg, e, calibrations, runner, video)
+        except Exception as exc:  # one broken episode is a failed row with its reason; the rest go on
+            log.exception("%s on %s, episode %d failed to run", cfg.task, cfg.robot, e)
+            r = _error_result(cfg, e, runner, exc)
         results.append(r)
         if progress is not None:
             progress(e, r.row)

@@ -102,3 +102,20 @@ def test_scripted_box_lift_on_two_arms(robot: str, calibrations: dict[str, Laten
     assert r.row["success"], r.row["detail"]
     assert {e for _, e in r.events if "grasped" in e} == {"arm 0 grasped box", "arm 1 grasped box"}
     assert r.row["safety_events"] == 0
+
+
+class _BrokenRunner(ScriptedRunner):
+    name = "broken"
+
+    def make(self, task, world, cfg):  # type: ignore[no-untyped-def]
+        raise RuntimeError("no policy here")
+
+
+def test_an_episode_that_cannot_run_is_a_failed_row_and_the_rest_go_on(calibrations: dict[str, LatencyCalibration]
+                                                                      ) -> None:
+    from deploy.evaluation import run_evaluation
+
+    res = run_evaluation(RolloutConfig(task="cup_arrangement", robot="ur5e"), 2, [calibrations["ur5e"]],
+                         _BrokenRunner())
+    assert [r.row["success"] for r in res] == [False, False]
+    assert all(r.row["stop_reason"] == "error: RuntimeError: no policy here" for r in res)

@@ -141,7 +141,7 @@ def pose_plan(keys: list[PoseKey]) -> DenseTrajectory:
         h00, h10, h01, h11 = _quintic(s)
         p[sel] = (h00[:, None] * a.T[:3, 3] + h10[:, None] * dur * np.asarray(a.velocity) + h01[:, None] * b.T[:3, 3]
                   + h11[:, None] * dur * np.asarray(b.velocity))
-        m = min_jerk(s)
+        m = np.clip(min_jerk(s), 0.0, 1.0)
         w[sel] = a.width + m * (b.width - a.width)
         R[sel] = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([a.T[:3, :3], b.T[:3, :3]])))(m).as_matrix()
         cursor += dur + b.hold
