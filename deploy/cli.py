@@ -39,7 +39,8 @@ def calibrate_latency_command(
 def deploy_command(
     policy: Annotated[str, typer.Option("--policy", help="'scripted' or a checkpoint directory (umi train).")] = "scripted",
     robot: Annotated[str, typer.Option("--robot", help="Simulated robot: ur5e or franka.")] = "ur5e",
-    task: Annotated[str, typer.Option("--task", help="cup_arrangement or dynamic_toss.")] = "cup_arrangement",
+    task: Annotated[str, typer.Option("--task", help="cup_arrangement, dynamic_toss or box_lift (two arms).")]
+    = "cup_arrangement",
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Seeded episodes to run.")] = 20,
     no_latency_matching: Annotated[bool, typer.Option("--no-latency-matching",
                                                       help="Ablation: take every latency as zero.")] = False,

@@ -95,7 +95,8 @@ def dataset(
 def evaluate(
     checkpoint: Annotated[str, typer.Option(help="Checkpoint folder under $UMI_DATA/checkpoints/, or 'scripted'.")]
     = "default",
-    task: Annotated[str, typer.Option(help="cup_arrangement or dynamic_toss.")] = "cup_arrangement",
+    task: Annotated[str, typer.Option(help="cup_arrangement, dynamic_toss or box_lift (two arms).")]
+    = "cup_arrangement",
     robot: Annotated[list[str] | None, typer.Option("--robot", help="A simulated arm (repeat; default ur5e and "
                                                     "franka).")] = None,
     episodes: Annotated[int, typer.Option(min=1, help="Seeded episodes per robot.")] = 5,

@@ -12,7 +12,7 @@ from pipelines.resources import UmiData
 class EvaluationConfig(Config):  # type: ignore[misc]
     checkpoint: str = Field("default", description="Checkpoint folder under $UMI_DATA/checkpoints/ ('scripted': "
                                                    "the scripted policy instead).")
-    task: str = Field("cup_arrangement", description="cup_arrangement or dynamic_toss.")
+    task: str = Field("cup_arrangement", description="cup_arrangement, dynamic_toss or box_lift (two arms).")
     robots: list[str] = Field(["ur5e", "franka"], description="Simulated arms to deploy on, the same checkpoint.")
     episodes: int = Field(5, description="Seeded episodes per robot.")
     latency_matching: bool = Field(True, description="False: the ablation without latency matching.")
