@@ -84,9 +84,9 @@ def test_moving_the_base_mid_episode_does_not_change_the_outcome(calibrations: d
                                                                  ) -> None:
     cal = [calibrations["ur5e"]]
     move = (3.0, 0.04, -0.03)  # 3 s in, before the grasp: 4 cm along x, -3 cm along y
-    still = run_episode(RolloutConfig(task="cup_arrangement", robot="ur5e"), 0, cal, ScriptedRunner())
+    # the same episode without the move succeeds: test_scripted_cup_arrangement_succeeds[ur5e]
     moved = run_episode(RolloutConfig(task="cup_arrangement", robot="ur5e", base_move=move), 0, cal, ScriptedRunner())
-    assert still.row["success"] and moved.row["success"], moved.row["detail"]
+    assert moved.row["success"], moved.row["detail"]
     assert any("base moved" in e for _, e in moved.events)
     # the same move throws off a policy that keeps the table where it first saw it (absolute targets)
     fixed = run_episode(RolloutConfig(task="cup_arrangement", robot="ur5e", base_move=move, anchor="first"), 0, cal,
@@ -119,3 +119,30 @@ def test_an_episode_that_cannot_run_is_a_failed_row_and_the_rest_go_on(calibrati
                          _BrokenRunner())
     assert [r.row["success"] for r in res] == [False, False]
     assert all(r.row["stop_reason"] == "error: RuntimeError: no policy here" for r in res)
+
+
+def test_rollout_video_shows_both_views(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import av
+
+    from deploy.evaluation import _VideoWriter
+
+    task = get_deploy_task("cup_arrangement")
+    world = SimWorld(task.sim_task, task.grippables, [SimArmConfig(robot="ur5e")], [SimLatencies()],
+                     wrist_size=(160, 120))
+    try:
+        world.arms[0].teleport(task.start_pose(0))
+        world.reset(task.sample_objects(np.random.default_rng(0)))
+        writer = _VideoWriter(tmp_path / "v.mp4", 10.0)
+        for _ in range(4):
+            writer.add(world)
+            world.sleep(0.1)
+        writer.close()
+    finally:
+        world.close()
+    with av.open(str(tmp_path / "v.mp4")) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == 4 and frames[0].shape == (360, 960, 3)
+    left, right = frames[0][:, :480], frames[0][:, 480:]
+    assert left.std() > 20  # the third-person view
+    assert right[:, :60].mean() < 10 and right[150:210, 200:280].mean() > 40  # the fisheye circle in black
+    assert not list(tmp_path.glob(".*part*"))  # written to a temporary name and renamed

@@ -255,7 +255,7 @@ def _check_training(data_root: Path) -> None:
 
 def _check_evaluation(data_root: Path) -> None:
     """policy_evaluation through Dagster: the tiny checkpoint deployed on the simulated UR5e, one episode; the
-    results table with one row per episode, a video and a joint-velocity plot (its success is not asserted: two
+    results table with one row per episode and a joint-velocity plot (its success is not asserted: two
     optimizer steps teach nothing)."""
     import pyarrow.parquet as pq
 
@@ -263,7 +263,7 @@ def _check_evaluation(data_root: Path) -> None:
     from pipelines.run import instance_for, materialize_asset_job
 
     run = materialize_asset_job(instance_for(data_root), "evaluation_job", "policy_evaluation",
-                                {"checkpoint": "tiny", "robots": ["ur5e"], "episodes": 1})
+                                {"checkpoint": "tiny", "robots": ["ur5e"], "episodes": 1, "videos": 0})
     assert run.success, run.failed_steps
     out = data_root / "artifacts" / "policy_evaluation" / "tiny"
     rows = pq.read_table(out / "results.parquet").to_pylist()
@@ -271,5 +271,4 @@ def _check_evaluation(data_root: Path) -> None:
     assert rows[0]["robot"] == "ur5e" and rows[0]["task"] == "cup_arrangement" and rows[0]["policy"].startswith("learned")
     assert rows[0]["latency_matching"] and rows[0]["speed"] == 0.5
     assert (out / "joint_velocity_ur5e.png").stat().st_size > 5_000
-    assert len(list((out / "videos").glob("*.mp4"))) == 1
     assert (data_root / "calibration" / "latency_ur5e.json").exists()  # measured on the way: there was none
