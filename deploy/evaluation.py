@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -92,7 +93,7 @@ class EpisodeResult:
     events: list[tuple[float, str]]
 
 
-class PolicyRunner:
+class PolicyRunner(ABC):
     """What an episode needs of a policy: a fresh per-episode callable and how long to run it."""
 
     name: str
@@ -101,9 +102,9 @@ class PolicyRunner:
     obs_dt: float = 0.1  # seconds between observation steps
     wrist_size: tuple[int, int] | None = None  # (width, height) the policy's images come from; None: the config's
 
+    @abstractmethod
     def make(self, task: DeployTask, world: SimWorld, cfg: RolloutConfig) -> tuple[Policy, Callable[[], float]]:
         """(policy, duration_s()) for one episode; duration_s is read after each inference."""
-        raise NotImplementedError
 
 
 class ScriptedRunner(PolicyRunner):
