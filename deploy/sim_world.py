@@ -34,7 +34,7 @@ from umi_ops.config import UmiHardware
 from umi_ops.kinematics.robots import build_arm_spec
 from umi_ops.sim.gripper import GripperModel
 from umi_ops.sim.tasks.base import Task
-from umi_ops.sim.world import PARKED, VirtualWorld
+from umi_ops.sim.world import VirtualWorld
 
 FloatArray = NDArray[np.float64]
 TABLE = "table"  # the name of the table tag frame in a frame's perception
@@ -62,13 +62,9 @@ def _segment_distance(p: FloatArray, a: FloatArray, b: FloatArray) -> float:
 
 
 def look_at_xyaxes(pos: FloatArray, target: FloatArray) -> list[float]:
-    """MuJoCo camera ``xyaxes`` for a camera at ``pos`` looking at ``target`` with world z up."""
-    f = np.asarray(target, float) - np.asarray(pos, float)
-    f /= np.linalg.norm(f)
-    x = np.cross(f, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(x, f)
-    return [*x.tolist(), *y.tolist()]
+    """MuJoCo camera ``xyaxes`` (x right, y up) for a camera at ``pos`` looking at ``target``, world z up."""
+    R = se3.look_at(pos, target)[:3, :3]  # OpenCV: x right, y down, z forward
+    return [*R[:, 0].tolist(), *(-R[:, 1]).tolist()]
 
 
 OVERVIEW_CAMERA = "overview"
@@ -321,4 +317,4 @@ class SimWorld:
             a.close()
 
 
-__all__ = ["PARKED", "TABLE", "Grippable", "SimWorld"]
+__all__ = ["TABLE", "Grippable", "SimWorld", "look_at_xyaxes"]
