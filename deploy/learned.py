@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +41,7 @@ from deploy.controller import ActionChunk, Observation
 from deploy.evaluation import PolicyRunner, RolloutConfig
 from deploy.sim_world import SimWorld
 from deploy.tasks import DeployTask
-from umi_ops.datasets.images import CropResize, mirror_masks, mirror_swap
+from umi_ops.datasets.images import ImagePrep
 from umi_ops.policy.checkpoint import load_policy, read_checkpoint_config
 from umi_ops.policy.representation import ActionRepr, check_repr, layout, obs_lowdim
 
@@ -51,25 +51,6 @@ log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 Image = NDArray[np.uint8]
 DATASET_INFO = "dataset_info.json"
-
-
-class _ImagePrep:
-    """Raw frame (H, W, 3) uint8 -> training image (h, w, 3) uint8: the dataset build's crop + resize, then
-    its mirror swap when on (the same steps as :func:`umi_ops.datasets.build_dataset`)."""
-
-    def __init__(self, out_w: int, out_h: int, swap: bool, polygons: Sequence[Any] | None) -> None:
-        self.out = (out_w, out_h)
-        self._transforms: dict[tuple[int, int], CropResize] = {}
-        self._masks = (mirror_masks(out_h, out_w, None if polygons is None else
-                                    [np.asarray(p, dtype=np.float64) for p in polygons]) if swap else None)
-
-    def __call__(self, frame: Image) -> Image:
-        h, w = frame.shape[:2]
-        tf = self._transforms.get((w, h))
-        if tf is None:
-            tf = self._transforms[(w, h)] = CropResize(w, h, *self.out)
-        img = tf(np.ascontiguousarray(frame, dtype=np.uint8))
-        return mirror_swap(img, *self._masks) if self._masks is not None else img
 
 
 def _data_root(dataset_dir: Path) -> Path | None:
@@ -257,7 +238,7 @@ class LearnedRunner(PolicyRunner):
                              f"{build.get('image_height')}x{build.get('image_width')}")
         self.image_hw = (h, w)
         self.mirror_swap = bool(build.get("mirror_swap", False))
-        self.prep = _ImagePrep(w, h, self.mirror_swap, build.get("mirror_polygons"))
+        self.prep = ImagePrep(w, h, self.mirror_swap, build.get("mirror_polygons"))
 
         fps = data.get("fps") or info.get("fps")
         if not fps or float(fps) <= 0:

@@ -45,7 +45,7 @@ from scipy.spatial.transform import Rotation
 from umi_ops import se3
 from umi_ops.datasets.config import DatasetConfig, DatasetInfo
 from umi_ops.datasets.frames import FramePool, VideoReadError
-from umi_ops.datasets.images import CropResize, mirror_masks, mirror_swap
+from umi_ops.datasets.images import ImagePrep
 from umi_ops.datasets.lerobot_export import LeRobotWriter, VideoSettings
 from umi_ops.datasets.stats import ImageStats, RunningStats
 from umi_ops.datasets.zarr_export import ReplayBufferWriter, lowdim_keys
@@ -192,26 +192,6 @@ def _episode_lowdim(cols: dict[str, NDArray[Any]], a: int, b: int, n_robots: int
     return out, np.concatenate(state, axis=1).astype(np.float32)
 
 
-class _ImagePrep:
-    """Raw frame -> training image (crop + resize, then the mirror swap when on)."""
-
-    def __init__(self, cfg: DatasetConfig) -> None:
-        self.out = (cfg.image_width, cfg.image_height)
-        self._transforms: dict[tuple[int, int], CropResize] = {}
-        self._masks = (mirror_masks(cfg.image_height, cfg.image_width,
-                                    None if cfg.mirror_polygons is None else
-                                    [np.asarray(p, dtype=np.float64) for p in cfg.mirror_polygons])
-                       if cfg.mirror_swap else None)
-
-    def __call__(self, frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
-        h, w = frame.shape[:2]
-        tf = self._transforms.get((w, h))
-        if tf is None:
-            tf = self._transforms[(w, h)] = CropResize(w, h, *self.out)
-        img = tf(frame)
-        return mirror_swap(img, *self._masks) if self._masks is not None else img
-
-
 def _replace_dir(tmp: Path, out: Path) -> None:
     """Rename ``tmp`` to ``out``, replacing an existing ``out`` (the old one is removed only once the new is there)."""
     if not out.exists():
@@ -265,7 +245,7 @@ def _write(plan: _Plan, root: Path, cfg: DatasetConfig, progress: Progress | Non
                         chunks_size=cfg.chunks_size, data_files_size_in_mb=cfg.data_files_size_in_mb,
                         video_files_size_in_mb=cfg.video_files_size_in_mb)
           if cfg.export_lerobot else None)
-    prep = _ImagePrep(cfg)
+    prep = ImagePrep(cfg.image_width, cfg.image_height, cfg.mirror_swap, cfg.mirror_polygons)
     pool = FramePool(plan.video_paths, max_open=cfg.max_open_videos)
     stats: dict[str, RunningStats | ImageStats] = {k: RunningStats(s) for k, (s, _) in lowdim_keys(R).items()}
     for i in range(R):

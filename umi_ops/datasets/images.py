@@ -141,3 +141,24 @@ class CropResize:
         if crop.shape[1::-1] == self.out_size:
             return np.ascontiguousarray(crop)
         return np.asarray(cv2.resize(crop, self.out_size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+
+
+class ImagePrep:
+    """Raw frame (H, W, 3) uint8 -> training image (out_h, out_w, 3) uint8: :class:`CropResize` for the frame's
+    size, then the mirror swap when ``swap`` (with ``polygons``, default UMI's HERO9 mirrors). The dataset build
+    and deployment share it, so a policy sees at run time what it was trained on."""
+
+    def __init__(self, out_w: int, out_h: int, swap: bool = False,
+                 polygons: Sequence[Polygon | Sequence[Sequence[float]]] | None = None) -> None:
+        self.out = (out_w, out_h)
+        self._transforms: dict[tuple[int, int], CropResize] = {}
+        self._masks = (mirror_masks(out_h, out_w, None if polygons is None else
+                                    [np.asarray(p, dtype=np.float64) for p in polygons]) if swap else None)
+
+    def __call__(self, frame: Image) -> Image:
+        h, w = frame.shape[:2]
+        tf = self._transforms.get((w, h))
+        if tf is None:
+            tf = self._transforms[(w, h)] = CropResize(w, h, *self.out)
+        img = tf(np.ascontiguousarray(frame, dtype=np.uint8))
+        return mirror_swap(img, *self._masks) if self._masks is not None else img
