@@ -62,7 +62,14 @@ def deploy_command(
 ) -> None:
     """Run EPISODES seeded episodes of TASK on the simulated ROBOT through the latency-matched controller and
     print the success table."""
-    from deploy.evaluation import RolloutConfig, ScriptedRunner, results_table, run_evaluation, success_table
+    from deploy.evaluation import (
+        PolicyRunner,
+        RolloutConfig,
+        ScriptedRunner,
+        results_table,
+        run_evaluation,
+        success_table,
+    )
     from deploy.latency import LatencyCalibration, default_latency_path
     from deploy.pictures import joint_velocity_plot
     from deploy.tasks import DEPLOY_TASKS
@@ -91,7 +98,7 @@ def deploy_command(
     cal = LatencyCalibration.read(lat_path)
     n_arms = DEPLOY_TASKS[task].n_arms
     if policy == "scripted":
-        runner: ScriptedRunner | object = ScriptedRunner()
+        runner: PolicyRunner = ScriptedRunner()
     else:
         from deploy.learned import LearnedRunner
 
@@ -115,8 +122,7 @@ def deploy_command(
             tqdm.write(f"episode {e}: failed: {row['detail']}" + (f" (stopped: {row['stop_reason']})"
                                                                   if row["stop_reason"] else ""))
 
-    results = run_evaluation(cfg, episodes, [cal] * n_arms, runner, out=out, videos=videos,  # type: ignore[arg-type]
-                             progress=progress)
+    results = run_evaluation(cfg, episodes, [cal] * n_arms, runner, out=out, videos=videos, progress=progress)
     bar.close()
     rows = [r.row for r in results]
     typer.echo(success_table(rows))
