@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
 
@@ -12,6 +13,18 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
+
+
+@pytest.fixture
+def torch_one_thread() -> Iterator[None]:
+    """torch on one intra-op thread for the test: tiny CPU models run faster so, and far faster on a shared,
+    busy machine (two threads made a tiny U-Net call up to 200x slower here)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")

@@ -3,7 +3,6 @@ through the latency-matched controller; the model sees the dataset's images and 
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -38,12 +37,7 @@ TINY = {"encoder_width": 16, "lowdim_embed_dim": 8, "unet_channels": (16, 32), "
 ROLLOUT = RolloutConfig(task="cup_arrangement", robot="ur5e", speed=2.0, settle_s=0.2)
 
 
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def _write_video(path: Path, n: int, rng: np.random.Generator) -> None:

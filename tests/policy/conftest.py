@@ -1,17 +1,10 @@
-"""Policy tests run torch on one intra-op thread: tiny CPU models run faster so, and far faster on a
-shared, busy machine (two threads made a tiny U-Net call up to 200x slower here)."""
+"""Policy tests run torch on one intra-op thread (see ``torch_one_thread`` in tests/conftest.py)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
-import torch
 
 
 @pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def one_thread(torch_one_thread: None) -> None:
+    """Every test here gets :func:`torch_one_thread`."""
