@@ -46,12 +46,17 @@ def translation(x: float, y: float, z: float) -> FloatArray:
 
 
 def to_pose7(T: FloatArray) -> FloatArray:
-    """(…,4,4) -> (…,7) as ``x, y, z, qw, qx, qy, qz`` (unit quaternion, scalar first, qw >= 0)."""
+    """(…,4,4) -> (…,7) as ``x, y, z, qw, qx, qy, qz`` (unit quaternion, scalar first, qw >= 0).
+
+    A transform with a non-finite rotation (NaN for "no pose") gives NaN throughout."""
     T = np.asarray(T, dtype=np.float64)
     flat = T.reshape(-1, 4, 4)
-    q = Rotation.from_matrix(flat[:, :3, :3]).as_quat(scalar_first=True)
+    ok = np.asarray(np.isfinite(flat[:, :3, :3]).all(axis=(1, 2)), dtype=bool)
+    q = np.full((len(flat), 4), np.nan)
+    if ok.any():
+        q[ok] = Rotation.from_matrix(flat[ok, :3, :3]).as_quat(scalar_first=True)
     q = np.where(q[:, :1] < 0, -q, q)
-    out = np.concatenate([flat[:, :3, 3], q], axis=1)
+    out = np.concatenate([np.where(ok[:, None], flat[:, :3, 3], np.nan), q], axis=1)
     return out.reshape(*T.shape[:-2], 7)
 
 

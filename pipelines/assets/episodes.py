@@ -35,7 +35,9 @@ def filtered_episodes(
         robots=tuple(config.robots), feasibility=FeasibilityConfig(speed=config.speed))
     out = filter_scene(scene, umi.scene_dir(scene), video_timestamps["videos"], localized_trajectories["trajectories"],
                        gripper_calibration["widths"], cfg,
-                       progress=lambda d, n: context.log.info(f"{scene}: feasibility of {d}/{n} valid episodes"))
+                       progress=lambda d, n: context.log.info(f"{scene}: feasibility of {d}/{n} valid episodes"),
+                       localization=localized_trajectories["localization"],
+                       calibrations=gripper_calibration["gripper_calibrations"])
     eps = out["episodes"].to_pylist()
     for e in eps:
         if not e["valid"]:

@@ -12,7 +12,9 @@ tags). Per demonstration:
   disappears without a reason;
 - a piece shorter than ``min_duration_s`` becomes a rejected episode with the reason;
 - a demo without a usable frame, or whose video was rejected upstream (e.g. an unpaired
-  bimanual demo), is one rejected episode with the reason.
+  bimanual demo), is one rejected episode with the reason. Without a usable frame the reason says,
+  per video, whether no frame was localized or no gripper width is known, and why (``notes``:
+  the localization's and the width's reasons, by video id).
 
 Steps are on a grid at ``freq_hz`` from the episode start. For two grippers the grid runs
 where both are usable, and each step takes, per gripper, the nearest usable frame within
@@ -25,6 +27,7 @@ the ``feasible_<robot>`` columns are added by the kinematic filter).
 from __future__ import annotations
 
 import itertools
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -97,6 +100,18 @@ class _Track:
     usable: NDArray[np.bool_]
     width: NDArray[np.float64]
     tcp: dict[str, NDArray[np.float64]]
+    posed: NDArray[np.bool_] | None = None  # tracked or inertial
+
+    def why_unusable(self, notes: Mapping[str, Mapping[str, str]]) -> str:
+        """What a video without a usable frame lacks, and why (``notes["pose"|"width"][video_id]``)."""
+        posed = self.posed if self.posed is not None else self.usable
+        if not posed.any():
+            what, why = "no frame localized", notes.get("pose", {}).get(self.video_id)
+        elif not np.isfinite(self.width).any():
+            what, why = "no gripper width known", notes.get("width", {}).get(self.video_id)
+        else:
+            what, why = "no frame both localized and with a known gripper width", None
+        return f"{self.video_id}: {what}" + (f" ({why})" if why else "")
 
 
 def _bridge(t_ns: NDArray[np.int64], width: NDArray[np.float64], max_gap_s: float) -> NDArray[np.float64]:
@@ -122,10 +137,11 @@ def _track(video_id: str, trajectories: pa.Table, widths: pa.Table, max_width_ga
     width = np.array([np.nan if w_of.get(int(f)) is None else float(w_of[int(f)]) for f in fi], dtype=np.float64)
     width = _bridge(np.asarray(tr.column("t_ns").to_numpy(), dtype=np.int64), width, max_width_gap_s)
     states = tr.column("state").to_pylist()
-    usable = np.array([s in USABLE_STATES for s in states], dtype=bool) & np.isfinite(width)
+    posed = np.array([s in USABLE_STATES for s in states], dtype=bool)
+    usable = posed & np.isfinite(width)
     tcp = {c: np.array(tr.column(c).to_numpy(zero_copy_only=False), dtype=np.float64)
            for c in se3.pose_column_names("tcp")}
-    return _Track(video_id, np.asarray(tr.column("t_ns").to_numpy(), dtype=np.int64), fi, usable, width, tcp)
+    return _Track(video_id, np.asarray(tr.column("t_ns").to_numpy(), dtype=np.int64), fi, usable, width, tcp, posed)
 
 
 def _nearest_usable(tk: _Track, t: NDArray[np.int64], tol_ns: int) -> NDArray[np.int64]:
@@ -149,17 +165,17 @@ def _pieces(ok: NDArray[np.bool_]) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
-def _demo_episodes(scene: str, base_id: str, tracks: list[_Track], cfg: EpisodeConfig
-                   ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def _demo_episodes(scene: str, base_id: str, tracks: list[_Track], cfg: EpisodeConfig,
+                   notes: Mapping[str, Mapping[str, str]]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     step_ns = round(1e9 / cfg.freq_hz)
     gap_tol = int(cfg.max_gap_s * 1e9 / 2) + 1
     sync_tol = int(cfg.max_sync_s * 1e9) + 1
     usable_t = [tk.t_ns[tk.usable] for tk in tracks]
     vids = ",".join(tk.video_id for tk in tracks)
     if any(not len(u) for u in usable_t):
-        none = [tk.video_id for tk, u in zip(tracks, usable_t, strict=True) if not len(u)]
+        none = [tk.why_unusable(notes) for tk, u in zip(tracks, usable_t, strict=True) if not len(u)]
         return [_rejected(scene, f"{base_id}-0", tracks, "no_usable_frames", f"no usable frame (tracked or inertial, with a known "
-                          f"gripper width) in {', '.join(none)}")], []
+                          f"gripper width) in {'; '.join(none)}")], []
     start, end = max(int(u[0]) for u in usable_t), min(int(u[-1]) for u in usable_t)
     if end <= start:
         return [_rejected(scene, f"{base_id}-0", tracks, "no_overlap", "the grippers' usable stretches do not overlap in time")], []
@@ -238,11 +254,13 @@ def _rejected(scene: str, eid: str, tracks: list[_Track] | list[str], kind: str,
 
 
 def cut_episodes(scene: str, videos: pa.Table, trajectories: pa.Table, widths: pa.Table,
-                 config: EpisodeConfig | None = None) -> dict[str, pa.Table]:
+                 config: EpisodeConfig | None = None,
+                 notes: Mapping[str, Mapping[str, str]] | None = None) -> dict[str, pa.Table]:
     """``episodes`` and ``steps`` of every demonstration of the scene (see the module docstring).
 
     ``videos``: the ``videos`` table (role, status, error, pair_id, gripper_side);
-    ``trajectories``: ``localized_trajectories``; ``widths``: ``gripper_widths``."""
+    ``trajectories``: ``localized_trajectories``; ``widths``: ``gripper_widths``; ``notes``: why a video may
+    have no pose (``notes["pose"][video_id]``) or no width (``notes["width"][video_id]``), for the reasons."""
     cfg = config or EpisodeConfig()
     demos = [r for r in videos.to_pylist() if r["role"] == "demo"]
     units: dict[str, list[dict[str, Any]]] = {}
@@ -260,7 +278,7 @@ def cut_episodes(scene: str, videos: pa.Table, trajectories: pa.Table, widths: p
                                                                                       else "") for r in bad)))
             continue
         tracks = [_track(r["video_id"], trajectories, widths, cfg.max_width_gap_s) for r in rows]
-        e, s = _demo_episodes(scene, base, tracks, cfg)
+        e, s = _demo_episodes(scene, base, tracks, cfg, notes or {})
         episodes += e
         steps += s
     return {"episodes": pa.Table.from_pylist(episodes, schema=EPISODES_SCHEMA),

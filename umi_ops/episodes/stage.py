@@ -123,12 +123,35 @@ def _poses(steps: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
     return se3.poses_from_columns("tcp", cols), (t - t[0]) * 1e-9
 
 
+def unusable_notes(videos: pa.Table, localization: pa.Table | None,
+                   calibrations: pa.Table | None) -> dict[str, dict[str, str]]:
+    """Why a demo may have no pose (its localization's reason) or no width (its gripper is unknown, or the
+    gripper's calibration failed), by video id: the details of a ``no_usable_frames`` rejection."""
+    pose = {r["video_id"]: r["reason"] for r in (localization.to_pylist() if localization is not None else [])
+            if r["reason"]}
+    cal = {r["gripper_id"]: r["reason"] for r in (calibrations.to_pylist() if calibrations is not None else [])
+           if r["status"] != "ok" and r["reason"]}
+    width: dict[str, str] = {}
+    for r in videos.to_pylist():
+        if r["role"] != "demo":
+            continue
+        if r["gripper_id"] is None:
+            width[r["video_id"]] = next((p for p in str(r["role_reason"] or "").split("; ")
+                                         if p.startswith("gripper unknown")), "gripper unknown")
+        elif r["gripper_id"] in cal:
+            width[r["video_id"]] = f"gripper {r['gripper_id']} has no calibration: {cal[r['gripper_id']]}"
+    return {"pose": pose, "width": width}
+
+
 def filter_scene(scene: str, scene_dir: Path, videos: pa.Table, trajectories: pa.Table, widths: pa.Table,
                  config: FilterConfig | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> dict[str, pa.Table]:
-    """``episodes``, ``steps`` and ``feasibility`` of one scene (see the module docstring)."""
+                 progress: Callable[[int, int], None] | None = None, *,
+                 localization: pa.Table | None = None, calibrations: pa.Table | None = None) -> dict[str, pa.Table]:
+    """``episodes``, ``steps`` and ``feasibility`` of one scene (see the module docstring). ``localization``
+    and ``calibrations`` (the stages' summary tables), when given, make rejection reasons specific."""
     cfg = config or FilterConfig()
-    cut = cut_episodes(scene, videos, trajectories, widths, cfg.cut)
+    cut = cut_episodes(scene, videos, trajectories, widths, cfg.cut,
+                       notes=unusable_notes(videos, localization, calibrations))
     episodes = cut["episodes"].to_pylist()
     steps = cut["steps"]
     by_ep: dict[str, list[dict[str, Any]]] = {}

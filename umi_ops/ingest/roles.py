@@ -10,11 +10,12 @@ frame at a time and every k-th frame (about 3 per second, at least ~40 per video
 long enough to look for ArUco tags with ``cv2.aruco.ArucoDetector`` at full resolution (frames
 under 480 px high are enlarged first; nothing is ever shrunk). Candidate squares that OpenCV
 finds but cannot decode (tags of a few pixels, as in tiny virtual sessions) are matched
-against the configured tag ids only (finger and table tags, 4 rotations) by normalized
-correlation of their 4x4 inner cells; a match needs a correlation of at least 0.75 and a lead
-of 0.1 over any other id. Per sampled frame we keep: which configured tags are seen, and for
+against every id of the dictionary (4 rotations) by normalized correlation of their 4x4
+inner cells; a match needs a correlation of at least 0.75 and a lead of 0.1 over any other id
+(matching the configured ids only made the tags of an unknown gripper pass for a known one). Per sampled frame we keep: which configured tags are seen, and for
 each gripper whose two finger tags are both seen, the pixel distance between their centres
-(it grows as the gripper opens). The camera's motion is the mean gyroscope rate ``mean |ω|``
+(it grows as the gripper opens); and the tags of the dictionary that are not configured, by the
+number of sampled frames they are seen in (an unknown gripper's finger tags). The camera's motion is the mean gyroscope rate ``mean |ω|``
 (rad/s) over the whole video.
 
 Rules (:func:`assign_roles`), applied to the videos whose status is ``ok``:
@@ -24,7 +25,8 @@ Rules (:func:`assign_roles`), applied to the videos whose status is ``ok``:
    sampled frames, when it is seen in at least 20% of them (and at least 2) and in at least
    twice as many frames as any other pair (the other gripper of a bimanual demo may be in
    view). Otherwise the id is inherited from the videos of the same camera serial (majority);
-   else it is unknown (null). A serial whose videos show two different grippers is reported
+   else it is unknown (null); its reason then names the unconfigured tags seen in at least 20%
+   of the sampled frames (the finger tags of a gripper missing from the tag config). A serial whose videos show two different grippers is reported
    in the ``role_reason`` of each of them.
 2. **Gripper calibration.** The finger-tag distance of the video's gripper oscillates: its
    range (5th to 95th percentile) is at least 30% of its open value (95th percentile), and it
@@ -117,6 +119,10 @@ LOWRES_MAX_SIDE_PX = 16.0
 LOWRES_MIN_SCORE = 0.75
 LOWRES_MIN_LEAD = 0.1
 
+#: Starts the part of ``role_reason`` of a still video with finger tags in view whose fingers do not open and
+#: close enough for a gripper calibration (a calibration recorded without working the gripper).
+CALIBRATION_NEAR_MISS = "not a calibration"
+
 #: Rule thresholds (see the module docstring).
 GRIPPER_MIN_FRACTION = 0.2
 CALIB_MIN_CYCLES = 3
@@ -142,9 +148,10 @@ def _marker_cells(dictionary: Any, tag_id: int) -> npt.NDArray[np.float32]:
 
 
 class TagSampler:
-    """Finds the configured tags (finger and table) in single grayscale frames.
+    """Finds the tags of a dictionary in single grayscale frames.
 
-    ``detect(gray)`` returns ``{tag_id: (x, y)}``, tag centres in pixels of the given frame."""
+    ``detect(gray)`` returns ``{tag_id: (x, y)}`` for the configured tags (finger and table), tag
+    centres in pixels of the given frame; ``detect_all(gray)`` also the set of other ids seen."""
 
     _CELL = 8  # canonical patch: px per cell
 
@@ -165,7 +172,7 @@ class TagSampler:
         self._inner[c:-c, c:-c] = True
         ids: list[int] = []
         rows: list[npt.NDArray[np.float64]] = []
-        for tag_id in self.ids:
+        for tag_id in range(int(self.dictionary.bytesList.shape[0])):
             cells = _marker_cells(self.dictionary, tag_id)
             big = cv2.resize(cells, (s, s), interpolation=cv2.INTER_NEAREST)
             big = cv2.GaussianBlur(big, (0, 0), c / 2)  # what a tag of ~1 px per cell looks like
@@ -197,6 +204,9 @@ class TagSampler:
         return best_id, float(scores[best])
 
     def detect(self, gray: npt.NDArray[np.uint8]) -> dict[int, tuple[float, float]]:
+        return self.detect_all(gray)[0]
+
+    def detect_all(self, gray: npt.NDArray[np.uint8]) -> tuple[dict[int, tuple[float, float]], set[int]]:
         height = gray.shape[0]
         scale = max(1, math.ceil(DETECT_MIN_HEIGHT / max(height, 1)))
         image = gray
@@ -205,9 +215,12 @@ class TagSampler:
         detector = self.detector if scale == 1 else self.small_detector
         corners, ids, rejected = detector.detectMarkers(image)
         found: dict[int, tuple[float, float, float]] = {}  # id -> (x, y, score)
+        others: set[int] = set()
         if ids is not None:
             for quad, tag_id in zip(corners, ids.ravel(), strict=True):
-                if int(tag_id) in self.ids:
+                if int(tag_id) not in self.ids:
+                    others.add(int(tag_id))
+                else:
                     x, y = quad.reshape(4, 2).mean(axis=0) / scale
                     found[int(tag_id)] = (float(x), float(y), 2.0)
         for quad in rejected:
@@ -219,10 +232,12 @@ class TagSampler:
             if m is None:
                 continue
             low_id, score = m
-            if low_id not in found or found[low_id][2] < score:
+            if low_id not in self.ids:
+                others.add(low_id)
+            elif low_id not in found or found[low_id][2] < score:
                 cx, cy = q.mean(axis=0) / scale
                 found[low_id] = (float(cx), float(cy), score)
-        return {k: (v[0], v[1]) for k, v in sorted(found.items())}
+        return {k: (v[0], v[1]) for k, v in sorted(found.items())}, others
 
 
 # ------------------------------------------------------------------------------ features
@@ -245,6 +260,7 @@ class ContentFeatures:
     gyro_mean_rad_s: float | None
     duration_s: float
     n_decoded: int = 0
+    other_tag_frames: tuple[tuple[int, int], ...] = ()  # (unconfigured tag id, sampled frames), by id
 
     @property
     def table_fraction(self) -> float:
@@ -335,6 +351,7 @@ def content_features(
     n_sampled = 0
     distances: list[list[float]] = [[] for _ in range(n_pairs)]
     n_decoded = 0
+    other_frames: Counter[int] = Counter()
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
@@ -343,7 +360,8 @@ def content_features(
             if i % step:
                 continue
             gray = np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
-            seen = sampler.detect(gray)
+            seen, others = sampler.detect_all(gray)
+            other_frames.update(others)
             del gray
             n_sampled += 1
             table_frames += tags.table_tag_id in seen
@@ -365,7 +383,53 @@ def content_features(
         ),
         duration_s=duration_s,
         n_decoded=n_decoded,
+        other_tag_frames=tuple(sorted(other_frames.items())),
     )
+
+
+def _other_tags_hint(f: ContentFeatures, tags: TagConfig) -> str:
+    """For a video that misses the table tag: the unconfigured tags it sees often (a table tag of another id?)."""
+    finger = {i for pair in tags.finger_tag_ids for i in pair}
+    often = [(i, n) for i, n in f.other_tag_frames if i not in finger and n >= max(2, GRIPPER_MIN_FRACTION * f.n_sampled)]
+    if not often:
+        return ""
+    listing = ", ".join(f"{i} in {n}" for i, n in often)
+    return f", but tag {listing} of them: is the table tag another id than the config's?"
+
+
+def _unknown_gripper_reason(f: ContentFeatures, tags: TagConfig) -> str:
+    """Why a video has no gripper: no finger tags at all, or tags that no configured gripper has."""
+    frequent = [(i, n) for i, n in f.other_tag_frames if i != tags.table_tag_id
+                and n >= max(2, GRIPPER_MIN_FRACTION * f.n_sampled)]
+    if not frequent:
+        return "gripper unknown: no finger tags seen"
+    listing = ", ".join(f"{i} in {n}/{f.n_sampled}" for i, n in frequent)
+    pairs = "; ".join(f"{a},{b}" for a, b in tags.finger_tag_ids)
+    return (f"gripper unknown: tags {listing} sampled frames are not the finger tags of any configured gripper "
+            f"({pairs}): a gripper missing from the tag config")
+
+
+def no_mapping_reason(videos: Sequence[Mapping[str, Any]]) -> str:
+    """Why a scene has no mapping video, from its ``videos`` rows: per camera, what its first video
+    (the one the protocol records as the mapping scan) lacks."""
+    first: dict[str, Mapping[str, Any]] = {}
+    for r in sorted(videos, key=lambda r: (r["start_t_ns"] or 0, r["file_name"])):
+        if r["status"] == "ok" and r["role"] == "demo":
+            first.setdefault(str(r["camera_serial"]), r)
+    why = "; ".join(f"{r['file_name']} (first video of camera {serial}): {str(r['role_reason']).split('; ')[0]}"
+                    for serial, r in sorted(first.items()))
+    return ("no usable mapping video in the scene" + (f": {why}" if why else " (see videos.role / videos.error)")
+            + ". Record the mapping scan first, the table tag in view, or name it in manifest.yaml (role: mapping)")
+
+
+def calibration_near_misses(videos: Sequence[Mapping[str, Any]], gripper_id: int) -> list[str]:
+    """``"<file>: <why not>"`` for the videos of a gripper that look like a calibration attempt that failed."""
+    out = []
+    for r in videos:
+        if r["gripper_id"] == gripper_id and r["role"] == "demo":
+            miss = [part for part in str(r["role_reason"] or "").split("; ") if part.startswith(CALIBRATION_NEAR_MISS)]
+            out += [f"{r['file_name']}: {m}" for m in miss]
+    return out
 
 
 # ------------------------------------------------------------------------------ manifest
@@ -519,7 +583,7 @@ def assign_roles(
             out[i].gripper_id = e["gripper_id"]
             out[i].reasons.append(f"gripper {e['gripper_id']}: manifest")
         elif out[i].gripper_id is None:
-            out[i].reasons.append("gripper unknown: no finger tags seen")
+            out[i].reasons.append(_unknown_gripper_reason(v.features, tags))
         g = out[i].gripper_id
         if g is not None and g < len(tags.finger_tag_ids):
             a, b = tags.finger_tag_ids[g]
@@ -543,6 +607,10 @@ def assign_roles(
             fixed[i] = True
         elif cycles >= CALIB_MIN_CYCLES:
             d.reasons.append(f"not a calibration: {cycles} finger cycles but the camera moves ({_motion(f)})")
+        elif _is_still(f, median_gyro) and f.dominant_pair is not None and f.distance_px.size >= 4:
+            d.reasons.append(f"{CALIBRATION_NEAR_MISS}: the camera is still with the finger tags in view, but the "
+                             f"fingers open and close {cycles} times (a calibration needs {CALIB_MIN_CYCLES}, "
+                             f"finger-tag distance {np.percentile(f.distance_px, 5):.1f}-{f.open_px:.1f} px)")
 
     # 3. mapping per camera.
     def calib_range(idx: list[int]) -> float | None:
@@ -575,7 +643,8 @@ def assign_roles(
                 why[i] = f"gripper actuates ({rng:.1f} px of {ref:.1f} px)"
                 continue
             if f.table_fraction < MAPPING_MIN_TABLE_FRACTION or f.table_frames < MAPPING_MIN_TABLE_FRAMES:
-                why[i] = f"table tag in only {f.table_frames} of {f.n_sampled} sampled frames"
+                why[i] = (f"table tag (id {tags.table_tag_id}) in only {f.table_frames} of {f.n_sampled} sampled "
+                          f"frames{_other_tags_hint(f, tags)}")
                 continue
             best = i
             break

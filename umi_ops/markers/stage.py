@@ -20,6 +20,7 @@ import pyarrow.compute as pc
 
 from umi_ops.camera.fisheye import UMI_HERO9_2_7K, FisheyeIntrinsics
 from umi_ops.config import TagConfig
+from umi_ops.ingest.roles import CALIB_MIN_CYCLES, calibration_near_misses
 from umi_ops.markers.detect import TAG_DETECTIONS_SCHEMA, detect_video
 from umi_ops.markers.width import (
     GRIPPER_WIDTHS_SCHEMA,
@@ -126,6 +127,10 @@ def calibrate_scene(
             cals[g] = max(good, key=lambda c: c.n_frames)
             continue
         why = "; ".join(c.reason or "" for c in attempts) or f"no gripper calibration video of gripper {g}"
+        misses = calibration_near_misses(rows, g)
+        if misses and not attempts:
+            why += (f" ({'; '.join(misses)}): record one working the fingers fully open and closed at least "
+                    f"{CALIB_MIN_CYCLES} times")
         fallback = _earlier_calibration(earlier, scene, g, tag_ids)
         if fallback is not None:
             cals[g] = replace(fallback, scene=scene, reason=f"{why}; using the calibration of scene "

@@ -36,7 +36,7 @@ import pyarrow as pa
 from umi_ops import se3
 from umi_ops.artifacts import write_table_atomic, write_text_atomic
 from umi_ops.camera.fisheye import UMI_HERO9_2_7K, FisheyeIntrinsics
-from umi_ops.config import UmiHardware
+from umi_ops.config import TagConfig, UmiHardware
 from umi_ops.sim.gripper import GripperModel
 from umi_ops.sim.imu import ImuNoise, simulate_imu
 from umi_ops.sim.motion import (
@@ -88,6 +88,9 @@ class SynthConfig:
     unusable_demos: tuple[int, ...] | None = None
     # Demos that end with a reach to REACH_OUT_TARGET (far end of the table, out of a robot's reach).
     reach_out_demos: tuple[int, ...] = ()
+    # The tags physically on this session's grippers and table (None: UMI's, as the pipeline expects).
+    # Hostile cases: a gripper built with other finger tags, a table tag of the wrong id.
+    tags: TagConfig | None = None
 
     def __post_init__(self) -> None:
         if self.demos < 0:
@@ -104,8 +107,9 @@ class SynthConfig:
             raise SynthError(f"scene name must be a plain folder name, got {self.scene!r}")
         if not 0 <= self.exposure_s < 1 / float(self.fps):
             raise SynthError(f"exposure_s must be in [0, 1/fps), got {self.exposure_s}")
-        if self.calibration_cycles < 5:
-            raise SynthError(f"calibration_cycles must be >= 5 (UMI's protocol), got {self.calibration_cycles}")
+        if self.calibration_cycles < 5 and self.calibration_cycles != 0:
+            raise SynthError(f"calibration_cycles must be >= 5 (UMI's protocol), or 0 (the fingers never open), "
+                             f"got {self.calibration_cycles}")
         try:
             task = get_task(self.task)
         except ValueError as e:
@@ -229,6 +233,9 @@ def _calibration_motion(cfg: SynthConfig, rng: np.random.Generator) -> DenseTraj
     """The gripper held still-ish over the table while the fingers open and close fully."""
     p = (rng.uniform(-0.05, 0.05), rng.uniform(-0.12, -0.05), rng.uniform(0.1, 0.15))
     yaw, pitch = rng.uniform(-0.2, 0.2), rng.uniform(0.5, 0.8)
+    if not cfg.calibration_cycles:  # the person held the gripper up to the camera but never worked it
+        return keyframe_motion([Keyframe(p, yaw, pitch, 0.0, 0.0, hold=3.0),
+                                Keyframe(p, yaw, pitch, 0.0, 0.0, duration=1.0, hold=3.0)], rng)
     kf = [Keyframe(p, yaw, pitch, 0.0, 0.078, hold=0.8)]
     for _ in range(cfg.calibration_cycles):
         kf.append(Keyframe(p, yaw, pitch, 0.0, 0.0, duration=rng.uniform(0.6, 0.9),  # fully closed
@@ -245,6 +252,11 @@ def _serial(cfg: SynthConfig, camera: int) -> str:
     return "C3441" + "".join(str(int(d)) for d in digits)  # HERO9 Black serials start with C3441
 
 
+def hardware(cfg: SynthConfig) -> UmiHardware:
+    """The virtual UMI hardware of a session: UMI's, with ``cfg.tags`` on it when given."""
+    return UmiHardware() if cfg.tags is None else UmiHardware(tags=cfg.tags)
+
+
 def snap_to_timecode(t_ns: int, fps: Fraction) -> int:
     """The first time at or after ``t_ns`` that a frame-accurate timecode (HH:MM:SS:FF) can state."""
     ns = 1_000_000_000
@@ -259,7 +271,7 @@ def snap_to_timecode(t_ns: int, fps: Fraction) -> int:
 def schedule(cfg: SynthConfig) -> list[VideoJob]:
     """Every recording of the session, in the order a person makes them, with clocks and file names."""
     task = get_task(cfg.task)
-    hw = UmiHardware()
+    hw = hardware(cfg)
     T_cam_tcp = hw.gripper.T_cam_tcp
     rng = _rng(cfg, 7)
     fps = float(cfg.fps)
@@ -332,9 +344,9 @@ def _world_and_renderer(cfg: SynthConfig, camera: int) -> tuple[Any, Any]:
     from umi_ops.sim.render import FisheyeRenderer
     from umi_ops.sim.world import VirtualWorld
 
-    key = (cfg.task, cfg.grippers, cfg.seed, cfg.width, cfg.height, cfg.mirrors, cfg.fov_deg, camera)
+    key = (cfg.task, cfg.grippers, cfg.seed, cfg.width, cfg.height, cfg.mirrors, cfg.fov_deg, cfg.tags, camera)
     if key not in _WORLD_CACHE:
-        hw = UmiHardware()
+        hw = hardware(cfg)
         gm = GripperModel(geometry=hw.gripper, mirrors_enabled=cfg.mirrors)
         world = VirtualWorld(get_task(cfg.task), cfg.grippers, hw.tags, gm, cfg.seed, cfg.face_size)
         renderer = FisheyeRenderer(world.model, camera, cfg.intrinsics, gm, cfg.face_size, np.radians(cfg.fov_deg / 2))
@@ -388,7 +400,7 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
     from umi_ops.sim.world import rollout
 
     task = get_task(cfg.task)
-    hw = UmiHardware()
+    hw = hardware(cfg)
     T_cam_tcp = hw.gripper.T_cam_tcp
     plan = plan_for(cfg, task, job.role, job.index, job.camera, T_cam_tcp)
     world, renderer = _world_and_renderer(cfg, job.camera)
@@ -583,7 +595,7 @@ def _write_side_files(cfg: SynthConfig, scene_dir: Path, videos: list[dict[str, 
 
     from umi_ops.sim.render import build_maps, region_masks
 
-    hw = UmiHardware()
+    hw = hardware(cfg)
     intr = cfg.intrinsics
     intr.save(scene_dir / "camera_intrinsics.json", extra={"virtual_camera": True, "fov_deg": cfg.fov_deg})
     gm = GripperModel(geometry=hw.gripper, mirrors_enabled=cfg.mirrors)
@@ -628,7 +640,7 @@ def gripper_masks(cfg: SynthConfig, gm: GripperModel, mirror: np.ndarray) -> dic
     from umi_ops.sim.render import FisheyeRenderer
     from umi_ops.sim.world import VirtualWorld
 
-    hw = UmiHardware()
+    hw = hardware(cfg)
     task = get_task(cfg.task)
     world = VirtualWorld(task, cfg.grippers, hw.tags, gm, cfg.seed, cfg.face_size)
     world.reset(task.rest_poses())

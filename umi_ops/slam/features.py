@@ -97,8 +97,11 @@ def learn_static_mask(paths: list[Path], shape: tuple[int, int], every: int = 30
 
     Dense optical flow (Farneback, half resolution) between frame ``k`` and ``k + gap`` every
     ``every`` frames of ``paths``; a pixel whose median flow stays under ``max_flow_px`` (at half
-    resolution) is static. Closed and dilated by a few pixels. Mirrors reflect the moving world
-    and are not found this way."""
+    resolution) is static. Only pairs in which the world moves count (the flow's 75th percentile
+    at least ``4 * max_flow_px``): a still camera, or a lens covered by a finger, shows no flow
+    anywhere and says nothing about which pixels are rigid to the camera (counted, such pairs made
+    a whole scene's pixels "static"). Closed and dilated by a few pixels. Mirrors reflect the
+    moving world and are not found this way."""
     h, w = shape
     hw = (max(w // 2, 1), max(h // 2, 1))
     mags: list[NDArray[np.float32]] = []
@@ -110,7 +113,9 @@ def learn_static_mask(paths: list[Path], shape: tuple[int, int], every: int = 30
             elif k % every == gap and prev is not None:
                 cur = cv2.resize(gray, hw, interpolation=cv2.INTER_AREA)
                 flow = cv2.calcOpticalFlowFarneback(prev, cur, None, 0.5, 3, 15, 3, 5, 1.2, 0)
-                mags.append(np.linalg.norm(flow, axis=2).astype(np.float32))
+                mag = np.linalg.norm(flow, axis=2).astype(np.float32)
+                if float(np.percentile(mag, 75)) >= 4 * max_flow_px:
+                    mags.append(mag)
     if len(mags) < 5:
         return np.zeros((h, w), np.uint8)
     static = (np.median(np.array(mags), axis=0) < max_flow_px).astype(np.uint8) * 255

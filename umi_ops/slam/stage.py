@@ -32,6 +32,7 @@ from umi_ops import se3
 from umi_ops.artifacts import write_text_atomic
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import GripperGeometry, TagConfig
+from umi_ops.ingest.roles import no_mapping_reason
 from umi_ops.markers.stage import scene_intrinsics
 from umi_ops.slam.features import SiftExtractor, image_mask, iter_frames, learn_static_mask
 from umi_ops.slam.localize import LocalizeOptions, MapIndex, VisualPose, localize_frames
@@ -224,7 +225,7 @@ def map_scene(
                    mapping_videos=", ".join(r["file_name"] for r in rows))
     keyframes = KEYFRAMES_SCHEMA.empty_table()
     if not rows:
-        summary["reason"] = "no usable mapping video in the scene (see videos.role / videos.error)"
+        summary["reason"] = no_mapping_reason(videos.to_pylist())
     else:
         w, h = int(rows[0]["width"]), int(rows[0]["height"])
         if cfg.intrinsics is not None:
