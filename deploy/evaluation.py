@@ -16,7 +16,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import pyarrow as pa
@@ -65,9 +65,12 @@ class RolloutConfig:
     wrist_size: tuple[int, int] = (320, 240)
     video_fps: float = 10.0
     settle_s: float = 1.0
+    backend: str = "sim"  # "sim" (SimWorld) or "franky:HOST[:PORT]" (deploy.franky_backend, robot "franka")
 
     def __post_init__(self) -> None:
         get_deploy_task(self.task)
+        if self.backend != "sim" and not self.backend.startswith("franky:"):
+            raise ValueError(f"backend must be 'sim' or 'franky:HOST[:PORT]', got {self.backend!r}")
         if self.steps_per_inference < 1 or self.horizon < self.steps_per_inference:
             raise ValueError(f"need 1 <= steps_per_inference <= horizon, got {self.steps_per_inference}, {self.horizon}")
         if self.speed is not None and not (math.isfinite(self.speed) and self.speed > 0):
@@ -127,6 +130,8 @@ def setup_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCa
     task = cfg.task_def
     s = episode_seed(cfg.seed, episode)
     rng = np.random.default_rng(s)
+    if cfg.backend != "sim":
+        return _franky_setup(cfg, task, rng, calibrations, runner)
     arm_cfgs = [SimArmConfig(robot=cfg.robot, placement=task.placement(cfg.robot, i), control_hz=cfg.control_hz)
                 for i in range(task.n_arms)]
     lats = [replace(cfg.latencies, seed=s + i) for i in range(task.n_arms)]
@@ -144,6 +149,23 @@ def setup_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCa
         policy_dt=cfg.policy_dt, speed=cfg.run_speed, obs_horizon=runner.obs_horizon, obs_dt=runner.obs_dt,
         latency_matching=cfg.latency_matching, safety=task.safety))
     return world, ctl
+
+
+def _franky_setup(cfg: RolloutConfig, task: DeployTask, rng: np.random.Generator,
+                  calibrations: list[LatencyCalibration], runner: PolicyRunner
+                  ) -> tuple[SimWorld, LatencyMatchedController]:
+    """The episode on a franky arm: the same seeded objects, the arm moved to the start pose through franky."""
+    from deploy.franky_backend import franky_episode
+
+    if task.n_arms != 1 or cfg.robot != "franka" or cfg.base_move is not None:
+        raise ValueError(f"the franky backend runs one-arm tasks on robot 'franka' without base moves, got "
+                         f"{task.name} ({task.n_arms} arms) on {cfg.robot!r}, base_move={cfg.base_move}")
+    world = franky_episode(cfg.backend, task, task.sample_objects(rng))
+    ctl = LatencyMatchedController(world.arms, world.cameras, calibrations, ControllerConfig(
+        policy_dt=cfg.policy_dt, speed=cfg.run_speed, obs_horizon=runner.obs_horizon, obs_dt=runner.obs_dt,
+        latency_matching=cfg.latency_matching, safety=task.safety))
+    # FrankyWorld has the part of SimWorld that run_episode and the tasks' success checks use
+    return cast(SimWorld, world), ctl
 
 
 def run_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCalibration], runner: PolicyRunner,
@@ -289,7 +311,7 @@ def run_evaluation(cfg: RolloutConfig, episodes: int, calibrations: list[Latency
     results = []
     for e in range(episodes):
         video = None
-        if out is not None and e < videos:
+        if out is not None and e < videos and cfg.backend == "sim":  # a franky arm films nothing
             lm = "matched" if cfg.latency_matching else "unmatched"
             video = Path(out) / "videos" / f"{cfg.task}_{cfg.robot}_{runner.name}_{lm}_ep{e:03d}.mp4"
         try:
