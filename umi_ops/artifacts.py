@@ -4,11 +4,17 @@ made of several tables, ``<root>/artifacts/<asset>/<scene>/<table>.parquet``.
 Writes go to a temporary name in the same folder, then ``os.replace``: a reader never sees
 half a file and an interrupted run leaves the previous version intact. Files are written
 deterministically (no timestamps in the metadata), so the same table gives the same bytes.
+
+Temporary names carry the writer's pid (:func:`temp_prefix`): a writer killed with SIGKILL cannot
+clean up, so the next writer into the same folder removes what dead writers left there
+(:func:`sweep_dead_temps`); a live writer's temporary files are never touched.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -22,10 +28,56 @@ def data_root(root: str | os.PathLike[str] | None = None) -> Path:
     return Path(root) if root else Path(os.environ.get("UMI_DATA", "umi_data"))
 
 
+_TEMP = re.compile(r"^\..+\.tmp(\d+)-")
+
+
+def temp_prefix(name: str) -> str:
+    """The prefix of a temporary name for ``name``: hidden, and tagged with this process's pid."""
+    return f".{name}.tmp{os.getpid()}-"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def sweep_dead_temps(folder: Path) -> list[Path]:
+    """Remove the temporary files and folders (:func:`temp_prefix`) that writers which are no longer
+    running left in ``folder``; returns what was removed."""
+    removed = []
+    try:
+        entries = list(Path(folder).iterdir())
+    except FileNotFoundError:
+        return removed
+    for p in entries:
+        m = _TEMP.match(p.name)
+        if m is None or _alive(int(m.group(1))):
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
+
+
+def make_temp_dir(final: Path) -> Path:
+    """A temporary folder beside ``final`` (to fill, then rename onto it); dead writers' leftovers go first."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    sweep_dead_temps(final.parent)
+    return Path(tempfile.mkdtemp(prefix=temp_prefix(final.name), dir=final.parent))
+
+
 def _replace_atomically(path: Path, write: Callable[[str], object]) -> Path:
     """Call ``write(tmp)`` on a temporary name beside ``path``, fsync it, rename it to ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    sweep_dead_temps(path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path.name), suffix=".partial", dir=path.parent)
     os.close(fd)
     try:
         write(tmp)

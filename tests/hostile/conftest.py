@@ -12,10 +12,10 @@ import os
 import shutil
 import subprocess
 import sys
-from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -120,33 +120,8 @@ def can_drop_root_read() -> bool:
     return os.geteuid() != 0 or shutil.which("setpriv") is not None
 
 
-@pytest.fixture(scope="session")
-def hostile() -> Any:
-    """The helpers above, as one namespace: ``hostile.read_recording(path)`` and so on."""
-
-    class _Helpers:
-        pass
-
-    h = _Helpers()
-    for f in (read_recording, write_recording, covered, corrupt_telemetry_payload, sha256s, make_unreadable,
-              run_umi, can_drop_root_read):
-        setattr(h, f.__name__, staticmethod(f))
-    h.Recording = Recording  # type: ignore[attr-defined]
-    h.DAY_NS = DAY_NS  # type: ignore[attr-defined]
-    return h
-
-
-@pytest.fixture
-def fresh_root(tmp_path: Path) -> Iterator[Path]:
-    root = tmp_path / "umi_data"
-    (root / "sessions").mkdir(parents=True)
-    yield root
-    for p in root.rglob("*"):  # let pytest remove what a test made unreadable
-        if p.is_file() and not os.access(p, os.R_OK):
-            p.chmod(0o644)
-
-
 def copy_raw(src_scene: Path, dst_scene: Path, names: list[str] | None = None) -> Path:
+    """A new scene whose raw_videos are copies of ``src_scene``'s MP4s (or those of ``names``)."""
     raw = dst_scene / "raw_videos"
     raw.mkdir(parents=True)
     for p in sorted((src_scene / "raw_videos").glob("*.MP4")):
@@ -156,6 +131,9 @@ def copy_raw(src_scene: Path, dst_scene: Path, names: list[str] | None = None) -
 
 
 @pytest.fixture(scope="session")
-def copy_raw_videos() -> Callable[..., Path]:
-    """``copy_raw_videos(src_scene_dir, dst_scene_dir, names=None)`` -> the new scene's raw_videos folder."""
-    return copy_raw
+def hostile() -> SimpleNamespace:
+    """The helpers above as one namespace (``hostile.read_recording(path)``, ...), and ``DAY_NS``."""
+    return SimpleNamespace(
+        read_recording=read_recording, write_recording=write_recording, covered=covered,
+        corrupt_telemetry_payload=corrupt_telemetry_payload, sha256s=sha256s, make_unreadable=make_unreadable,
+        run_umi=run_umi, can_drop_root_read=can_drop_root_read, copy_raw=copy_raw, DAY_NS=DAY_NS)

@@ -81,7 +81,7 @@ def test_mapping_needs_no_actuation_and_the_table_tag() -> None:
     ]
     out = assign_roles("s", vids)
     assert [d.role for d in out] == ["demo", "demo", "mapping"]
-    assert "gripper actuates" in out[0].role_reason and "table tag in only 0" in out[1].role_reason
+    assert "gripper actuates" in out[0].role_reason and "table tag (id 13) in only 0" in out[1].role_reason
 
 
 def test_bimanual_pairing_rejection_and_sides() -> None:

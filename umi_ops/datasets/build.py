@@ -28,7 +28,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -43,6 +42,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from umi_ops import se3
+from umi_ops.artifacts import make_temp_dir, temp_prefix
 from umi_ops.datasets.config import DatasetConfig, DatasetInfo
 from umi_ops.datasets.frames import FramePool, VideoReadError
 from umi_ops.datasets.images import ImagePrep
@@ -197,7 +197,7 @@ def _replace_dir(tmp: Path, out: Path) -> None:
     if not out.exists():
         os.replace(tmp, out)
         return
-    trash = out.with_name(f".{out.name}.old-{os.getpid()}")
+    trash = out.with_name(f"{temp_prefix(out.name)}old")
     if trash.exists():
         shutil.rmtree(trash)
     os.replace(out, trash)
@@ -221,8 +221,7 @@ def build_dataset(episodes: pa.Table, steps: pa.Table, videos: pa.Table, out_dir
     cfg = config or DatasetConfig()
     out = Path(out_dir).absolute()
     plan = _plan(episodes, steps, videos, cfg)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.building-", dir=out.parent))
+    tmp = make_temp_dir(out)
     try:
         info = _write(plan, tmp, cfg, progress)
         _replace_dir(tmp, out)

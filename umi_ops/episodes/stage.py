@@ -133,10 +133,10 @@ def unusable_notes(videos: pa.Table, localization: pa.Table | None,
            if r["status"] != "ok" and r["reason"]}
     width: dict[str, str] = {}
     for r in videos.to_pylist():
-        if r["role"] != "demo":
+        if r.get("role") != "demo" or "gripper_id" not in r:
             continue
         if r["gripper_id"] is None:
-            width[r["video_id"]] = next((p for p in str(r["role_reason"] or "").split("; ")
+            width[r["video_id"]] = next((p for p in str(r.get("role_reason") or "").split("; ")
                                          if p.startswith("gripper unknown")), "gripper unknown")
         elif r["gripper_id"] in cal:
             width[r["video_id"]] = f"gripper {r['gripper_id']} has no calibration: {cal[r['gripper_id']]}"

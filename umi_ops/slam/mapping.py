@@ -34,6 +34,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from umi_ops import se3
+from umi_ops.artifacts import make_temp_dir, temp_prefix
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import TagConfig
 from umi_ops.markers.detect import TagDetector
@@ -351,7 +352,7 @@ def build_map(
 
     pycolmap.set_random_seed(opts.seed)
     pycolmap.logging.minloglevel = 2  # COLMAP's INFO/WARNING chatter; errors still show
-    work = Path(tempfile.mkdtemp(prefix="umi_map_", dir=work_root))
+    work = make_temp_dir(Path(work_root or tempfile.gettempdir()) / "umi_map")
     try:
         rec = _sfm(keyframes, intr, work, opts, say)
         s, R, t, views, residual, spread = _world_alignment(rec, keyframes, intr, tags, opts.min_tag_views, mask)
@@ -375,8 +376,7 @@ def build_map(
 def save_map(sm: SceneMap, out_dir: Path) -> Path:
     """Write the map to ``out_dir`` atomically: COLMAP binary model, keyframe features, facts."""
     out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    tmp = make_temp_dir(out_dir)
     try:
         (tmp / "colmap").mkdir()
         sm.reconstruction.write(str(tmp / "colmap"))
@@ -398,7 +398,7 @@ def save_map(sm: SceneMap, out_dir: Path) -> Path:
         }
         (tmp / "map.json").write_text(json.dumps(facts, indent=2))
         if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old")
+            old = out_dir.with_name(f"{temp_prefix(out_dir.name)}old")
             shutil.rmtree(old, ignore_errors=True)
             out_dir.rename(old)
             tmp.rename(out_dir)
