@@ -2,25 +2,50 @@
 
 from __future__ import annotations
 
+import contextlib
+from dataclasses import replace
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+if TYPE_CHECKING:
+    from deploy.latency import LatencyCalibration
+
+
+ROBOT_HELP = ("Robot: ur5e or franka (the simulated arm), or franky:HOST[:PORT], a Franka FR3 driven through "
+              "franky-control (HOST 127.x: the franky-sim simulator, python -m deploy.franky_server).")
+START_SIM_HELP = ("With --robot franky:127.x.y.z: start the local franky-sim server (python -m deploy.franky_server) "
+                  "for this command when none answers there, and stop it after.")
+
 
 def calibrate_latency_command(
-    robot: Annotated[str, typer.Option("--robot", help="Robot model: ur5e or franka (the simulated arm).")] = "ur5e",
+    robot: Annotated[str, typer.Option("--robot", help=ROBOT_HELP)] = "ur5e",
     out: Annotated[Path | None, typer.Option("--out", help="Latency file to write "
                                              "(default $UMI_DATA/calibration/latency_<robot>.json).")] = None,
     duration: Annotated[float, typer.Option("--duration", help="Seconds of sinusoid motion.")] = 6.0,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated camera jitter.")] = 0,
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+    start_sim: Annotated[bool, typer.Option("--start-sim", help=START_SIM_HELP)] = False,
 ) -> None:
-    """Measure the simulated ROBOT's arm, gripper, camera and proprioception latencies and write the latency file."""
+    """Measure ROBOT's arm, gripper, camera and proprioception latencies and write the latency file."""
     from deploy.latency import CalibrationConfig, calibrate_latency, default_latency_path
     from deploy.sim_arm import SimArm, SimArmConfig, SimLatencies
     from umi_ops.kinematics.robots import ROBOT_NAMES
 
+    if robot.startswith("franky:"):
+        from deploy.franky_backend import calibrate_franky, parse_address
+        from deploy.franky_server import franky_session
+
+        try:
+            parse_address(robot)
+        except ValueError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+        with franky_session(robot, start_sim) as address:
+            cal = calibrate_franky(address, duration_s=duration)
+        _report(cal, out or default_latency_path("franky", root))
+        return
     if robot not in ROBOT_NAMES:
         typer.echo(f"error: unknown robot {robot!r}; known: {', '.join(ROBOT_NAMES)}", err=True)
         raise typer.Exit(2)
@@ -30,7 +55,11 @@ def calibrate_latency_command(
         cal = calibrate_latency(arm, config=CalibrationConfig(duration_s=duration))
     finally:
         arm.close()
-    path = cal.write(out or default_latency_path(robot, root))
+    _report(cal, out or default_latency_path(robot, root))
+
+
+def _report(cal: LatencyCalibration, out: Path) -> None:
+    path = cal.write(out)
     for key in ("arm_s", "gripper_s", "camera_s", "proprio_s"):
         typer.echo(f"{key:10s} {getattr(cal, key) * 1000:7.1f} ms  ({cal.method[key]})")
     typer.echo(f"wrote {path}")
@@ -38,7 +67,7 @@ def calibrate_latency_command(
 
 def deploy_command(
     policy: Annotated[str, typer.Option("--policy", help="'scripted' or a checkpoint directory (umi train).")] = "scripted",
-    robot: Annotated[str, typer.Option("--robot", help="Simulated robot: ur5e or franka.")] = "ur5e",
+    robot: Annotated[str, typer.Option("--robot", help=ROBOT_HELP)] = "ur5e",
     task: Annotated[str, typer.Option("--task", help="cup_arrangement, dynamic_toss or box_lift (two arms).")]
     = "cup_arrangement",
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Seeded episodes to run.")] = 20,
@@ -59,9 +88,10 @@ def deploy_command(
     base_move: Annotated[str | None, typer.Option("--base-move", help="T,DX,DY: at T s into each episode move "
                                                   "the robot base by (DX, DY) m without telling it.")] = None,
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+    start_sim: Annotated[bool, typer.Option("--start-sim", help=START_SIM_HELP)] = False,
 ) -> None:
-    """Run EPISODES seeded episodes of TASK on the simulated ROBOT through the latency-matched controller and
-    print the success table."""
+    """Run EPISODES seeded episodes of TASK on ROBOT (simulated, or a franky FR3) through the latency-matched
+    controller and print the success table."""
     from deploy.evaluation import (
         PolicyRunner,
         RolloutConfig,
@@ -76,16 +106,27 @@ def deploy_command(
     from umi_ops.artifacts import write_table_atomic
     from umi_ops.kinematics.robots import ROBOT_NAMES
 
+    backend = "sim"
+    if robot.startswith("franky:"):
+        from deploy.franky_backend import parse_address
+
+        try:
+            parse_address(robot)
+        except ValueError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+        backend, robot = robot, "franka"
     if robot not in ROBOT_NAMES:
         typer.echo(f"error: unknown robot {robot!r}; known: {', '.join(ROBOT_NAMES)}", err=True)
         raise typer.Exit(2)
     if task not in DEPLOY_TASKS:
         typer.echo(f"error: unknown task {task!r}; known: {', '.join(sorted(DEPLOY_TASKS))}", err=True)
         raise typer.Exit(2)
-    lat_path = latency or default_latency_path(robot, root)
+    lat_path = latency or default_latency_path("franky" if backend != "sim" else robot, root)
     if not lat_path.exists():
         typer.echo(f"error: no latency file {lat_path}: measure the arm first with "
-                   f"`umi calibrate-latency --robot {robot}` (or give --latency FILE)", err=True)
+                   f"`umi calibrate-latency --robot {robot if backend == 'sim' else backend}` (or give --latency "
+                   "FILE)", err=True)
         raise typer.Exit(2)
     move = None
     if base_move:
@@ -106,8 +147,12 @@ def deploy_command(
             typer.echo(f"error: --policy {policy!r} is neither 'scripted' nor a checkpoint directory", err=True)
             raise typer.Exit(2)
         runner = LearnedRunner(policy)
+    if backend != "sim" and (n_arms != 1 or move is not None):
+        typer.echo(f"error: {backend} runs one-arm tasks without --base-move (the arm is bolted down)", err=True)
+        raise typer.Exit(2)
     cfg = RolloutConfig(task=task, robot=robot, latency_matching=not no_latency_matching, speed=speed,
-                        steps_per_inference=steps_per_inference, inference_s=inference_s, base_move=move, seed=seed)
+                        steps_per_inference=steps_per_inference, inference_s=inference_s, base_move=move, seed=seed,
+                        backend=backend)
     from tqdm import tqdm
 
     bar = tqdm(total=episodes, desc=f"{task} on {robot}", unit="episode")
@@ -122,7 +167,12 @@ def deploy_command(
             tqdm.write(f"episode {e}: failed: {row['detail']}" + (f" (stopped: {row['stop_reason']})"
                                                                   if row["stop_reason"] else ""))
 
-    results = run_evaluation(cfg, episodes, [cal] * n_arms, runner, out=out, videos=videos, progress=progress)
+    with contextlib.ExitStack() as stack:
+        if backend != "sim":
+            from deploy.franky_server import franky_session
+
+            cfg = replace(cfg, backend=stack.enter_context(franky_session(backend, start_sim, task)))
+        results = run_evaluation(cfg, episodes, [cal] * n_arms, runner, out=out, videos=videos, progress=progress)
     bar.close()
     rows = [r.row for r in results]
     typer.echo(success_table(rows))

@@ -57,7 +57,7 @@ HAND_MOUNT = ToolMount(translation=(0.0, 0.0, 0.1034), quat_wxyz=(math.cos(math.
 # Where the arm stands for the franky backend (world = table tag frame): in front of the task area, facing it.
 # G's default corner (RobotPlacement()) leaves the far cup positions out of reach with the Franka hand, whose
 # TCP sits 0.13 m nearer the flange than the UMI gripper's (HAND_MOUNT vs FRANKA_MOUNT).
-FRANKY_PLACEMENT = RobotPlacement(x=0.0, y=-0.5, z=0.0, yaw=math.pi / 2)
+FRANKY_PLACEMENT = RobotPlacement(x=0.0, y=-0.6, z=0.0, yaw=math.pi / 2)
 
 
 def import_franky() -> Any:
@@ -132,7 +132,10 @@ class FrankyArm:
         self._connected = False
         self._stop_reason: str | None = None
         self._lock = threading.Lock()
-        self.commands: dict[str, int] = {"impedance_targets": 0, "gripper_moves": 0, "setup_motions": 0}
+        # robot_moves: libfranka Move commands, one per control session franky starts (a set-up motion, an
+        # impedance tracker; the tracker's torque stop continues its session); impedance_targets: streamed
+        # targets; gripper_moves: gripper Move commands
+        self.commands: dict[str, int] = {"robot_moves": 0, "impedance_targets": 0, "gripper_moves": 0}
         self.loop_dt: deque[float] = deque(maxlen=200_000)  # streaming loop periods, s
 
     # --- Arm protocol -----------------------------------------------------------------------------------
@@ -239,7 +242,7 @@ class FrankyArm:
             self.commands["gripper_moves"] += 1
             self._gripper.move(float(np.clip(width, 0.0, self.config.gripper_max_width)), self.config.gripper_speed)
         T_base_EE = self._T_base_world @ np.asarray(T_world_tcp, dtype=np.float64) @ self._tcp_T_EE
-        self.commands["setup_motions"] += 1
+        self.commands["robot_moves"] += 1
         self._robot.move(fr.CartesianMotion(fr.Affine(T_base_EE), fr.ReferenceType.Absolute), asynchronous=True)
         if not self._robot.join_motion(timeout_s):
             self._robot.stop()
@@ -278,6 +281,7 @@ class FrankyArm:
         self._tracker = self._franky.CartesianImpedanceTracker(
             self._robot, translational_stiffness=cfg.translational_stiffness,
             rotational_stiffness=cfg.rotational_stiffness)
+        self.commands["robot_moves"] += 1
         self._streaming.set()
 
     def _stop_tracking(self) -> None:

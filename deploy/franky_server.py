@@ -551,6 +551,28 @@ def franky_sim_server(cfg: FrankyServerConfig | None = None, timeout_s: float = 
             err.close()  # type: ignore[union-attr]
 
 
+@contextlib.contextmanager
+def franky_session(address: str, start_sim: bool = False, task: str = "cup_arrangement",
+                   log_path: Path | None = None) -> Iterator[str]:
+    """Use the franky robot at ``address`` (``franky:HOST[:PORT]``) for the ``with`` block; yields the address.
+
+    With ``start_sim``, a loopback HOST with no scene server answering gets one (:func:`franky_sim_server`)
+    for the block. On exit the franky connections close (:meth:`FrankyCell.close_all`), then the server stops."""
+    from deploy.franky_backend import FrankyCell, parse_address
+
+    host, port = parse_address(address)
+    with contextlib.ExitStack() as stack:
+        stack.callback(FrankyCell.close_all)
+        if start_sim and not server_running(host, port):
+            if not host.startswith("127."):
+                raise ValueError(f"--start-sim starts a local simulator on a loopback address, not on {host}")
+            h = stack.enter_context(franky_sim_server(FrankyServerConfig(host=host, port=port, task=task),
+                                                      log_path=log_path))
+            log.info("started franky_server pid %d on %s:%d", h.pid, h.host, h.port)
+            stack.callback(FrankyCell.close_all)  # runs before the server stops (LIFO)
+        yield f"franky:{host}:{port}"
+
+
 def _read_ready(proc: subprocess.Popen[str], timeout_s: float) -> str:
     assert proc.stdout is not None
     box: list[str] = []
