@@ -155,7 +155,7 @@ def deploy_command(
                         backend=backend)
     from tqdm import tqdm
 
-    bar = tqdm(total=episodes, desc=f"{task} on {robot}", unit="episode")
+    bar = tqdm(total=episodes, desc=f"{task} on {robot if backend == 'sim' else backend}", unit="episode")
     ok = 0
 
     def progress(e: int, row: dict[str, object]) -> None:

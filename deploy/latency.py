@@ -215,10 +215,11 @@ def calibrate_latency(arm: Arm, camera: Camera | None = None, config: Calibratio
     if not shown:
         raise ValueError("calibrate_latency: no camera frame showed the time display (displayed_time is None)")
     cam = float(np.median(shown))
-    xc = (f"cross-correlation of a {cfg.frequency_hz:g} Hz sinusoid command with the measured {{what}} over "
+    xc = ("cross-correlation of a {f:g} Hz sinusoid command with the measured {what} over "
           f"{cfg.duration_s:g} s, minus proprio_s")
-    method["arm_s"] = xc.format(what=f"TCP {'xyz'[cfg.axis]} ({cfg.amplitude_m * 1000:g} mm amplitude)")
-    method["gripper_s"] = xc.format(what=f"gripper width ({cfg.width_amplitude_m * 1000:g} mm amplitude)")
+    method["arm_s"] = xc.format(f=cfg.frequency_hz, what=f"TCP {'xyz'[cfg.axis]} ({cfg.amplitude_m * 1000:g} mm amplitude)")
+    method["gripper_s"] = xc.format(f=cfg.gripper_frequency_hz,
+                                    what=f"gripper width ({cfg.width_amplitude_m * 1000:g} mm amplitude)")
     method["camera_s"] = f"median receive time minus displayed time of the time display over {len(shown)} frames"
     details = {"e2e_arm_s": e2e_arm, "e2e_gripper_s": e2e_grip, "xcorr_peak_arm": c_arm, "xcorr_peak_gripper": c_grip,
                "n_states": float(len(st)), "n_frames": float(len(shown)),
