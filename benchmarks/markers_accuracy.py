@@ -30,6 +30,8 @@ def main() -> int:
     print(f"scene {r['scene']}: width MAE {r['width_mae_mm']:.2f} mm, p95 {r['width_p95_mm']:.2f} mm "
           f"over {r['width_frames']} demo frames")
     print(f"finger tag detection rate {100 * r['detection_rate']:.2f} % of {r['demo_frames']} demo frames")
+    print(f"one finger tag only: width MAE {r['single_tag_mae_mm']:.2f} mm, p95 {r['single_tag_p95_mm']:.2f} mm over "
+          f"{r['single_tag_frames']} demo frames; a width from two or one tag in {100 * r['width_known_rate']:.2f} %")
     print(f"table tag position error at 0.3-1 m: mean {r['table_err_mean_mm']:.2f} mm, median "
           f"{r['table_err_median_mm']:.2f} mm, p95 {r['table_err_p95_mm']:.2f} mm over {r['table_detections']} detections")
     print(f"({time.perf_counter() - t0:.1f} s)")

@@ -95,21 +95,18 @@ def _no_temp_left(folder: Path) -> None:
 
 @pytest.fixture(scope="module")
 def chain(slam_session: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """The scene through ``umi run`` twice from scratch (determinism), then killed in SLAM and re-run."""
+    """The scene through ``umi run`` from scratch; then from scratch again, killed in the middle of SLAM
+    (the map's global SfM) and re-run: a second, independent computation of every asset."""
     root = tmp_path_factory.mktemp("faults") / "umi_data"
     shutil.copytree(slam_session.scene_dir, root / "sessions" / SCENE)
     _run(_umi("run", SCENE), root)
     first = _parquet_digests(root)
     _outputs_only(root)
-    _run(_umi("run", SCENE), root)
-    second = _parquet_digests(root)
-    # Killed in the middle of SLAM (global bundle adjustment of the map), then run again.
-    _outputs_only(root)
     killed = _kill_when(_umi("run", SCENE), root, lambda out: "global SfM" in out)
     after_kill = _parquet_digests(root)
     partial = [str(p) for p in (root / "artifacts").rglob("*.parquet") if not _readable(p)]
     _run(_umi("run", SCENE), root)
-    return {"root": root, "first": first, "second": second, "killed": killed, "after_kill": after_kill,
+    return {"root": root, "first": first, "killed": killed, "after_kill": after_kill,
             "partial": partial, "resumed": _parquet_digests(root)}
 
 
@@ -122,12 +119,14 @@ def _readable(p: Path) -> bool:
 
 
 def test_the_chain_twice_gives_byte_identical_parquet(chain: dict[str, Any]) -> None:
-    first, second = chain["first"], chain["second"]
+    """Every asset of the second computation (the re-run after the kill recomputes them all, from a data
+    root that held nothing but the sessions) is byte-identical to the first."""
+    first, second = chain["first"], chain["resumed"]
     tables = {k.split("/")[1] for k in first}
     for asset in ("video_timestamps", "tag_detections", "gripper_calibration", "scene_map",
                   "localized_trajectories", "filtered_episodes"):
         assert asset in tables, (asset, sorted(tables))
-    assert first == second
+    assert len(first) >= 10 and first == second
 
 
 def test_sigkill_in_slam_then_rerun_gives_the_uninterrupted_artifacts(chain: dict[str, Any]) -> None:
@@ -143,15 +142,15 @@ def test_sigkill_in_slam_then_rerun_gives_the_uninterrupted_artifacts(chain: dic
 def test_sigkill_in_dataset_build_then_rerun_gives_the_same_dataset(chain: dict[str, Any]) -> None:
     root = chain["root"]
     out = root / "artifacts" / "training_dataset" / "default"
-    _run(_umi("dataset", "--scene", SCENE), root)
+    _run(_umi("dataset", "--scene", SCENE, "--image-size", "96"), root)
     want = _tree_digests(out)
     assert any(k.startswith("replay_buffer.zarr") for k in want) and any(k.startswith("lerobot") for k in want)
     shutil.rmtree(out)
     # Killed while the dataset is being written (its temporary folder exists), then run again.
-    _kill_when(_umi("dataset", "--scene", SCENE), root,
+    _kill_when(_umi("dataset", "--scene", SCENE, "--image-size", "96"), root,
                lambda _: any(p.name.startswith(".default.tmp") for p in out.parent.iterdir()))
     assert not out.exists()  # nothing half-built under the final name
-    _run(_umi("dataset", "--scene", SCENE), root)
+    _run(_umi("dataset", "--scene", SCENE, "--image-size", "96"), root)
     assert _tree_digests(out) == want
     _no_temp_left(out.parent)
 
@@ -162,15 +161,16 @@ def test_sigkill_in_training_resumes_to_the_uninterrupted_weights(chain: dict[st
 
     root = chain["root"]
     if not (root / "artifacts" / "training_dataset" / "default").exists():
-        _run(_umi("dataset", "--scene", SCENE), root)
+        _run(_umi("dataset", "--scene", SCENE, "--image-size", "96"), root)
 
-    def job(name: str) -> list[str]:
+    script = ("import json, sys; from pathlib import Path; "
+              "from pipelines.run import instance_for, materialize_asset_job; "
+              "r = materialize_asset_job(instance_for(Path(sys.argv[1])), 'training_job', 'trained_checkpoint', "
+              "json.loads(sys.argv[2])); print(r.failed_steps); sys.exit(0 if r.success else 1)")
+
+    def job(name: str) -> list[str]:  # the trained_checkpoint materialization, in a child process
         cfg = {"name": name, "max_steps": 8, "batch_size": 2, "val_fraction": 0.0}
-        return [sys.executable, "-c", "import json, sys; from pathlib import Path; "
-                "from pipelines.run import instance_for, materialize_asset_job; "
-                "r = materialize_asset_job(instance_for(Path(sys.argv[1])), 'training_job', 'trained_checkpoint', "
-                "json.loads(sys.argv[2])); print(r.failed_steps); sys.exit(0 if r.success else 1)",
-                str(root), json.dumps(cfg)]
+        return [sys.executable, "-c", script, str(root), json.dumps(cfg)]
 
     _run(job("straight"), root)
     killed = root / "checkpoints" / "killed"

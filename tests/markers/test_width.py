@@ -104,3 +104,31 @@ def test_widths_without_usable_calibration_are_unknown_and_video_filter_applies(
         widths_for_video(dets({}), both, good)
     out_b = widths_for_video(dets({f: 0.03 for f in range(5)}, video_id="s/b"), both, good, video_id="s/b")
     assert out_b.num_rows == 5 and out_b.column("width_state").to_pylist() == ["measured"] * 5
+
+
+def test_one_finger_tag_gives_the_width_about_the_fingers_midpoint() -> None:
+    """The cube hides the left tag for frames 30-59 (UMI's one-tag width); the fingers' midpoint sits off the
+    camera axis (x = 5 mm), which the video's own two-tag frames reveal. A lone tag at the wrong depth is
+    a stray detection and gives nothing."""
+    pc = pa.compute
+    calib = calibrate_gripper(dets(calib_widths()), (0, 1), "C3441")
+    true = {f: 0.03 + 0.0004 * f for f in range(90)}
+    table = dets(true)
+    shifted = pa.Table.from_pylist([{**r, "tag_x": r["tag_x"] + 0.005} for r in table.to_pylist()],
+                                   schema=TAG_DETECTIONS_SCHEMA)
+    hidden = pc.and_(pc.equal(shifted["tag_id"], 0), pc.and_(pc.greater_equal(shifted["frame_idx"], 30),
+                                                             pc.less(shifted["frame_idx"], 60)))
+    kept = shifted.filter(pc.invert(hidden))
+    stray = [{**r, "tag_z": r["tag_z"] + 0.05} for r in kept.to_pylist() if r["frame_idx"] == 70 and r["tag_id"] == 1]
+    kept = pa.concat_tables([kept.filter(pc.not_equal(kept["frame_idx"], 70)),
+                             pa.Table.from_pylist(stray, schema=TAG_DETECTIONS_SCHEMA)])
+    out = widths_for_video(kept, frames(90), calib, max_gap_s=0.0)
+    state = out.column("width_state").to_pylist()
+    w = out.column("gripper_width").to_pylist()
+    assert all(state[f] == "single_tag" for f in range(30, 60)) and state[29] == state[60] == "measured"
+    assert state[70] == "unknown" and w[70] is None
+    for f in range(30, 60):
+        assert w[f] == pytest.approx(true[f] + 2 * LATERAL + (calib.offset or 0.0), abs=1e-9)
+    # Without enough two-tag frames to fix the midpoint, one tag gives nothing.
+    few = kept.filter(pc.or_(pc.equal(kept["tag_id"], 1), pc.less(kept["frame_idx"], 3)))
+    assert "single_tag" not in widths_for_video(few, frames(90), calib).column("width_state").to_pylist()

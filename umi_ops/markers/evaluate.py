@@ -4,6 +4,8 @@ Only evaluations and tests read ground truth; the pipeline never does. Figures:
 
 - width error (m): measured width minus true ``gripper_width`` over the demo frames where both
   finger tags are detected (``measured`` frames of :func:`~umi_ops.markers.width.widths_for_video`);
+- one-tag width error (m): the same over the demo frames where only one finger tag is seen
+  (``single_tag`` frames), and the fraction of demo frames with a width from two or one tag;
 - detection rate: fraction of demo frames with both finger tags detected (the virtual finger
   tags are always in view of their own camera unless an object occludes them);
 - table tag position error (m): ``|t_cam_tag - t_true|`` with ``T_cam_tag_true = inv(T_world_cam)``
@@ -25,9 +27,9 @@ from umi_ops import se3
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import TagConfig
 from umi_ops.markers.detect import detect_video
-from umi_ops.markers.width import GripperCalibration, calibrate_gripper, finger_distances
+from umi_ops.markers.width import GripperCalibration, calibrate_gripper, finger_distances, finger_measurements
 
-__all__ = ["evaluate_scene", "table_tag_errors", "width_errors"]
+__all__ = ["evaluate_scene", "single_tag_errors", "table_tag_errors", "width_errors"]
 
 FloatArray = NDArray[np.float64]
 
@@ -40,6 +42,18 @@ def width_errors(detections: pa.Table, truth: pa.Table, calibration: GripperCali
     frames_ok = frames[frames < n]
     err = calibration.width(d[frames < n]) - true_w[frames_ok]
     return err, (len(frames_ok) / n if n else float("nan"))
+
+
+def single_tag_errors(detections: pa.Table, truth: pa.Table, calibration: GripperCalibration) -> FloatArray:
+    """Width errors (N,) m over the frames whose width comes from one finger tag."""
+    got = finger_measurements(detections, calibration.left_tag_id, calibration.right_tag_id)
+    lone = [(f, d) for f, d, state in got if state == "single_tag"]
+    if not lone:
+        return np.zeros(0)
+    frames, d = lone[0]
+    true_w = np.asarray(truth.column("gripper_width").to_numpy(), dtype=np.float64)
+    ok = frames < len(true_w)
+    return calibration.width(d[ok]) - true_w[frames[ok]]
 
 
 def table_tag_errors(detections: pa.Table, truth: pa.Table, tag_id: int,
@@ -72,7 +86,7 @@ def evaluate_scene(scene_dir: Path, tags: TagConfig | None = None) -> dict[str, 
             g = int(v["gripper_id"])
             calibs[g] = calibrate_gripper(dets[v["file_name"]], tuple(tags.finger_tag_ids[g]),  # type: ignore[arg-type]
                                           v["serial"], scene=meta["scene"], gripper_id=g, tags=tags)
-    w_err, n_frames, n_both = [], 0, 0
+    w_err, s_err, n_frames, n_both = [], [], 0, 0
     t_err = []
     for v in videos:
         t_e, _ = table_tag_errors(dets[v["file_name"]], truth[v["file_name"]], tags.table_tag_id)
@@ -81,10 +95,12 @@ def evaluate_scene(scene_dir: Path, tags: TagConfig | None = None) -> dict[str, 
             continue
         e, rate = width_errors(dets[v["file_name"]], truth[v["file_name"]], calibs[int(v["gripper_id"])])
         w_err.append(e)
+        s_err.append(single_tag_errors(dets[v["file_name"]], truth[v["file_name"]], calibs[int(v["gripper_id"])]))
         n = truth[v["file_name"]].num_rows
         n_frames += n
         n_both += round(rate * n)
     we = np.abs(np.concatenate(w_err)) if w_err else np.zeros(0)
+    se = np.abs(np.concatenate(s_err)) if s_err else np.zeros(0)
     te = np.concatenate(t_err) if t_err else np.zeros(0)
     return {
         "scene": meta["scene"],
@@ -93,6 +109,10 @@ def evaluate_scene(scene_dir: Path, tags: TagConfig | None = None) -> dict[str, 
         "width_p95_mm": float(np.percentile(we, 95) * 1e3) if we.size else float("nan"),
         "width_frames": int(we.size),
         "detection_rate": n_both / n_frames if n_frames else float("nan"),
+        "single_tag_mae_mm": float(se.mean() * 1e3) if se.size else float("nan"),
+        "single_tag_p95_mm": float(np.percentile(se, 95) * 1e3) if se.size else float("nan"),
+        "single_tag_frames": int(se.size),
+        "width_known_rate": (n_both + se.size) / n_frames if n_frames else float("nan"),
         "demo_frames": n_frames,
         "table_err_mean_mm": float(te.mean() * 1e3) if te.size else float("nan"),
         "table_err_median_mm": float(np.median(te) * 1e3) if te.size else float("nan"),

@@ -18,10 +18,15 @@ the video shows another gripper's tags, or the range ``d_open - d_closed`` is un
 ``min_range`` (10 mm: the fingers never opened).
 
 Width per frame (:func:`widths_for_video`): a frame where both tags are seen is ``measured``
-(width clipped below at 0, a width cannot be negative); a frame between two measured frames
-at most ``max_gap_s`` apart is ``interpolated`` linearly in time; every other frame (a long
-occlusion, before the first or after the last measurement, no usable calibration) is
-``unknown`` with a null width. Nothing is extrapolated.
+(width clipped below at 0, a width cannot be negative). A frame where only one finger tag is seen
+(the other hidden by a grasped object, or out of the image) is ``single_tag``, as in UMI: the
+fingers move symmetrically, so ``d = 2 * |x_tag - x_mid|``, with ``x_mid`` the median midpoint
+of the two tags over the video's own two-tag frames (at least :data:`MIN_MID_FRAMES` of them; UMI
+assumes 0) and the tag at its usual depth (within :data:`SINGLE_TAG_DEPTH_M` of its median depth
+in those frames, which rejects a stray detection). A frame between two such frames at most
+``max_gap_s`` apart is ``interpolated`` linearly in time; every other frame (a long occlusion,
+before the first or after the last measurement, no usable calibration) is ``unknown`` with a
+null width. Nothing is extrapolated.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ __all__ = [
     "GripperCalibration",
     "calibrate_gripper",
     "finger_distances",
+    "finger_measurements",
     "gripper_calibrations_table",
     "widths_for_video",
 ]
@@ -53,7 +59,11 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 CALIBRATION_STATUSES = ("ok", "error")
-WIDTH_STATES = ("measured", "interpolated", "unknown")
+WIDTH_STATES = ("measured", "single_tag", "interpolated", "unknown")
+#: Two-tag frames a video needs before one tag alone may give its width (they fix the fingers' midpoint).
+MIN_MID_FRAMES = 5
+#: A lone finger tag further than this (m) from its median depth in the two-tag frames is not trusted.
+SINGLE_TAG_DEPTH_M = 0.008
 #: Half-width (m) of the band around the 2nd / 98th percentile that makes a closed / open plateau.
 PLATEAU_M = 0.0015
 NS_PER_S = 1_000_000_000
@@ -139,6 +149,32 @@ def finger_distances(detections: pa.Table, tag_ids: tuple[int, int]) -> tuple[In
     xr = dict(zip(frame[tag == right].tolist(), x[tag == right].tolist(), strict=True))
     both = sorted(set(xl) & set(xr))
     return np.asarray(both, dtype=np.int64), np.asarray([xr[f] - xl[f] for f in both], dtype=np.float64)
+
+
+def finger_measurements(detections: pa.Table, left: int, right: int) -> list[tuple[IntArray, FloatArray, str]]:
+    """``(frame_idx, d, state)`` of the two-tag frames (``measured``) and the one-tag frames (``single_tag``)."""
+    both, d = finger_distances(detections, (left, right))
+    out = [(both, d, "measured")]
+    if len(both) < MIN_MID_FRAMES:
+        return out
+    frame = np.asarray(detections.column("frame_idx").to_numpy(), dtype=np.int64)
+    tag = np.asarray(detections.column("tag_id").to_numpy(), dtype=np.int64)
+    x = np.asarray(detections.column("tag_x").to_numpy(), dtype=np.float64)
+    z = np.asarray(detections.column("tag_z").to_numpy(), dtype=np.float64)
+    in_both = np.isin(frame, both)
+    xl = {f: v for f, v in zip(frame[(tag == left) & in_both].tolist(), x[(tag == left) & in_both].tolist(), strict=True)}
+    mid = float(np.median([xl[f] + dd / 2 for f, dd in zip(both.tolist(), d.tolist(), strict=True)]))
+    frames, dists = [], []
+    for tag_id, sign in ((left, -1.0), (right, 1.0)):
+        own = tag == tag_id
+        z_ref = float(np.median(z[own & in_both]))
+        lone = own & ~in_both & (np.abs(z - z_ref) <= SINGLE_TAG_DEPTH_M)
+        frames.append(frame[lone])
+        dists.append(2.0 * sign * (x[lone] - mid))
+    f_all, d_all = np.concatenate(frames), np.concatenate(dists)
+    order = np.argsort(f_all, kind="stable")
+    out.append((f_all[order], d_all[order], "single_tag"))
+    return out
 
 
 def _failed(base: dict[str, object], n: int, reason: str) -> GripperCalibration:
@@ -242,12 +278,13 @@ def widths_for_video(
     width = np.full(n, np.nan)
     state = np.full(n, "unknown", dtype=object)
     if calibration.ok and n:
-        mf, d = finger_distances(detections, (calibration.left_tag_id, calibration.right_tag_id))
-        pos = np.searchsorted(fidx, mf)
-        keep = (pos < n) & (fidx[np.minimum(pos, n - 1)] == mf)
-        pos, d = pos[keep], d[keep]
-        width[pos] = calibration.width(d)
-        state[pos] = "measured"
+        for mf, d, name in finger_measurements(detections, calibration.left_tag_id, calibration.right_tag_id):
+            pos = np.searchsorted(fidx, mf)
+            keep = (pos < n) & (fidx[np.minimum(pos, n - 1)] == mf)
+            pos, d = pos[keep], d[keep]
+            width[pos] = calibration.width(d)
+            state[pos] = name
+        pos = np.flatnonzero(state != "unknown")
         if len(pos) >= 2:
             t_s = (t_ns - t_ns[0]) / NS_PER_S
             inside = np.arange(n)
