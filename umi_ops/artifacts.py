@@ -49,7 +49,7 @@ def _alive(pid: int) -> bool:
 def sweep_dead_temps(folder: Path) -> list[Path]:
     """Remove the temporary files and folders (:func:`temp_prefix`) that writers which are no longer
     running left in ``folder``; returns what was removed."""
-    removed = []
+    removed: list[Path] = []
     try:
         entries = list(Path(folder).iterdir())
     except FileNotFoundError:
