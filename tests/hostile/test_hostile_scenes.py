@@ -106,14 +106,14 @@ def test_every_usable_video_is_processed_to_the_end(hostile_scene: dict[str, Any
 
 
 def test_corrupted_telemetry_payload_is_skipped_and_said(hostile_scene: dict[str, Any]) -> None:
-    """A bad sector in the middle of the GPMF track: the payload is dropped with a warning naming it; the
-    video, its IMU around the hole and its episode go on."""
+    """A bad sector in the middle of the GPMF track: the payload (1 s of IMU) is dropped with a warning naming
+    it; the video, its IMU around the hole and its episode go on."""
     root = hostile_scene["root"]
     row = _videos(root, "hostile")[CORRUPT]
     assert row["status"] == "ok" and row["role"] == "demo"
     assert f"payload {hostile_scene['payload']}" in row["warnings"] and "corrupted" in row["warnings"]
-    _, loc = query(root, f"SELECT kept_fraction FROM localization WHERE file_name = '{CORRUPT}'")
-    assert loc[0][0] > 0.99
+    _, loc = query(root, f"SELECT tracked, n_frames FROM localization WHERE file_name = '{CORRUPT}'")
+    assert loc[0][0] == loc[0][1]  # every frame tracked: the IMU hole is not integrated across
     eps = _episodes(root, CORRUPT.removesuffix(".MP4"))
     assert [e["valid"] for e in eps] == [True] and eps[0]["duration_s"] > 9.0
 

@@ -93,6 +93,26 @@ def test_smoother_bridges_a_gap_with_the_imu() -> None:
     assert all_err.mean() < 0.001  # smoothing beats the 1.7 mm (3D) visual noise
 
 
+def test_a_hole_in_the_imu_is_not_integrated_across() -> None:
+    """A second of IMU missing (a corrupted telemetry payload the reader skipped): the visual poses there
+    are kept, all tracked, instead of being outvoted by one sample held over the hole."""
+    rng = np.random.default_rng(1)
+    t = np.arange(150) / 30.0
+    T_true = _circle(t)
+    g = np.array([0.0, 0.0, -9.80665])
+    ti = np.arange(-0.05, t[-1] + 0.05, 1 / 200.0)
+    acc, gyr = _imu(ti, g, np.zeros(3), np.zeros(3))
+    hole = (ti > 2.0) & (ti < 3.0)
+    visual = [T.copy() for T in T_true]
+    for T in visual:
+        T[:3, 3] += rng.normal(0, 0.001, 3)
+    res = smooth_video((t * 1e9).astype(np.int64), list(visual), (ti[~hole] * 1e9).astype(np.int64), acc[~hole],
+                       gyr[~hole], g)
+    assert res.state == ["tracked"] * 150
+    err = np.linalg.norm(res.T_world_cam[:, :3, 3] - T_true[:, :3, 3], axis=1)
+    assert err[60:90].max() < 0.005
+
+
 def test_smoother_without_any_visual_pose_is_all_lost() -> None:
     t_ns = np.arange(10, dtype=np.int64) * 33_000_000
     res = smooth_video(t_ns, [None] * 10, t_ns, np.zeros((10, 3)), np.zeros((10, 3)), np.array([0, 0, -9.8]))

@@ -33,6 +33,8 @@ from numpy.typing import NDArray
 __all__ = ["ImuNoise", "SmoothOptions", "SmoothResult", "frame_states", "smooth_video"]
 
 FloatArray = NDArray[np.float64]
+#: Longest spacing (s) of IMU samples that is integrated across (GoPro IMUs sample at ~200 Hz).
+MAX_IMU_GAP_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -211,12 +213,18 @@ def smooth_video(
 def _preintegrate(
     params: gtsam.PreintegrationCombinedParams, ta: float, tb: float, ti: FloatArray, accel: FloatArray, gyro: FloatArray
 ) -> gtsam.PreintegratedCombinedMeasurements | None:
-    """Preintegrated IMU between frame times ``ta`` and ``tb`` (zero-order hold, split at the ends)."""
+    """Preintegrated IMU between frame times ``ta`` and ``tb`` (zero-order hold, split at the ends).
+
+    None where the samples do not cover the interval, or leave a hole longer than :data:`MAX_IMU_GAP_S`
+    in it (a corrupted telemetry payload skipped by the reader): holding one sample over a hole
+    integrates a made-up motion that then outvotes the good visual poses there."""
     if tb <= ta or len(ti) < 2 or ta < ti[0] or tb > ti[-1]:
         return None
-    pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
     i0 = max(int(np.searchsorted(ti, ta, side="right")) - 1, 0)
     i1 = int(np.searchsorted(ti, tb, side="left"))
+    if i1 > i0 and float(np.max(np.diff(ti[i0:i1 + 1]))) > MAX_IMU_GAP_S:
+        return None
+    pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
     cur = ta
     for i in range(i0, min(i1, len(ti) - 1) + 1):
         nxt = min(ti[i + 1] if i + 1 < len(ti) else tb, tb)
