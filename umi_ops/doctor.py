@@ -29,6 +29,10 @@ _VIDEO_REMEDY = {
     "duplicate": "the same bytes are in the scene twice: delete one copy",
     "rejected": "record (or copy) the matching video of the other gripper's camera, or move this one out",
 }
+_TABLE_TAG_REMEDY = ("the table shows another tag than the config's table tag: print and lay down the configured "
+                     "one (TagConfig.table_tag_id, DICT_4X4_50, 16 cm), or configure the id you used")
+_UNKNOWN_GRIPPER_REMEDY = ("add this gripper's finger tags to the tag config (TagConfig.finger_tag_ids), or give its "
+                           "videos a gripper_id in manifest.yaml")
 _EPISODE_REMEDY = {
     "video_rejected": "fix the video first (see its row above)",
     "no_usable_frames": "the demo was never localized: check the map and the mapping video; keep the lens "
@@ -69,15 +73,27 @@ def diagnose(root: Path, scene: str) -> list[Problem]:
                            ("demo", "demonstrations")):
             if role not in roles:
                 out.append(Problem("videos", scene, f"no usable {role} video", f"record {what}"))
+        for v in videos:
+            if v["status"] == "ok" and v["gripper_id"] is None and "gripper unknown: tags" in str(v["role_reason"]):
+                why = next(p for p in str(v["role_reason"]).split("; ") if p.startswith("gripper unknown"))
+                out.append(Problem("videos", str(v["file_name"]), why, _UNKNOWN_GRIPPER_REMEDY))
         for g in _rows(con, "gripper_calibrations", "AND status <> 'ok'", scene, "gripper_id"):
             out.append(Problem("gripper_calibration", f"gripper {g['gripper_id']}", str(g["reason"]),
                                "record a calibration video: close the fingers fully, then open them fully, "
                                "a few times, finger tags in view"))
         for m in _rows(con, "scene_maps", "AND status <> 'ok'", scene, "scene"):
-            out.append(Problem("map", scene, str(m["reason"]), "record a mapping video: move slowly around the "
-                                                                "table, the table tag in view from several sides"))
-        for loc in _rows(con, "localization", "", scene, "file_name"):
+            remedy = (_TABLE_TAG_REMEDY if "another id than the config's" in str(m["reason"]) else
+                      "record a mapping video: move slowly around the table, the table tag in view from several sides")
+            out.append(Problem("map", scene, str(m["reason"]), remedy))
+        locs = _rows(con, "localization", "", scene, "file_name")
+        no_map = [str(loc["file_name"]) for loc in locs if str(loc["reason"]).startswith("the scene has no map")]
+        if no_map:
+            out.append(Problem("localization", ", ".join(no_map), "not localized: the scene has no map",
+                               "fix the map first (see [map] above), then `umi run` the scene again"))
+        for loc in locs:
             kept = float(loc["kept_fraction"])  # type: ignore[arg-type]
+            if str(loc["file_name"]) in no_map:
+                continue
             if loc["status"] != "ok":
                 out.append(Problem("localization", str(loc["file_name"]), str(loc["reason"]),
                                    "fix the map first, or re-record this demo"))
@@ -85,8 +101,14 @@ def diagnose(root: Path, scene: str) -> list[Problem]:
                 out.append(Problem("localization", str(loc["file_name"]), f"only {kept:.1%} of its frames tracked "
                                    "or bridged by the IMU", "see its rejected episode pieces below"))
         for e in _rows(con, "episodes", "AND NOT valid", scene, "episode_id"):
-            out.append(Problem("episodes", str(e["episode_id"]), str(e["reject_reason"]),
-                               _EPISODE_REMEDY.get(str(e.get("reject_kind")), "see the reason")))
+            reason = str(e["reject_reason"])
+            remedy = _EPISODE_REMEDY.get(str(e.get("reject_kind")), "see the reason")
+            if "no gripper width known" in reason:
+                remedy = (_UNKNOWN_GRIPPER_REMEDY if "gripper unknown" in reason else
+                          "the gripper has no calibration: see its row above")
+            elif "the scene has no map" in reason:
+                remedy = "fix the map first (see [map] above)"
+            out.append(Problem("episodes", str(e["episode_id"]), reason, remedy))
         for f in _rows(con, "feasibility", "AND NOT feasible", scene, "episode_id, robot, robot_idx"):
             robot = f["robot"]
             out.append(Problem("feasibility", f"{f['episode_id']} ({robot})", str(f["reason"]),

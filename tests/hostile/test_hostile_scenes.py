@@ -184,6 +184,11 @@ def test_calibration_whose_fingers_never_open_says_so(odd_scene: dict[str, Any],
     _, w = query(root, "SELECT count(*) FROM gripper_widths WHERE gripper_width IS NOT NULL")
     assert w == [(0,)]  # no width is invented
     assert hostile.sha256s(root / "sessions" / "odd" / "raw_videos") == odd_scene["before"]
+    doc = hostile.run_umi(root, "doctor", "odd")
+    assert doc.returncode == 1
+    for w in ("another id than the config's", "print and lay down the configured one", "open and close 0 times",
+              "not localized: the scene has no map", "fix the map first"):
+        assert w in doc.stdout, (w, doc.stdout)
 
 
 def test_finger_tags_of_an_unknown_gripper_are_named(make_tiny_config: Any, hostile: Any, tmp_path: Path) -> None:
@@ -206,6 +211,9 @@ def test_finger_tags_of_an_unknown_gripper_are_named(make_tiny_config: Any, host
     (ep,) = _episodes(root, "GH010003")
     assert not ep["valid"] and "no gripper width known (gripper unknown: tags 24" in ep["reject_reason"]
     assert hostile.sha256s(root / "sessions" / "stranger" / "raw_videos") == before
+    doc = hostile.run_umi(root, "doctor", "stranger")
+    assert "[videos] GH010002.MP4: gripper unknown: tags 24" in doc.stdout
+    assert "add this gripper's finger tags to the tag config" in doc.stdout
 
 
 def test_scene_without_mapping_and_calibration_and_two_cameras_with_one_serial(

@@ -386,7 +386,7 @@ def localize_scene(
     rows: list[dict[str, object]] = []
     if ms["status"] != "ok":
         for j in jobs:
-            t, row = _all_lost(j, f"the scene has no map: {ms['reason']}")
+            t, row = _all_lost(j, f"the scene has no map: {str(ms['reason']).split(':')[0]} (scene_maps.reason says why)")
             tables.append(t)
             rows.append(row)
     else:
