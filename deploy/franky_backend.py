@@ -16,7 +16,8 @@
 - gripper widths: a thread samples the width trajectory and sends ``Gripper.move_async`` whenever the
   previous move has finished (libfranka's gripper runs one command at a time) and the target moved more
   than ``gripper_deadband``; it reads ``Gripper.width`` for the state.
-- episode set-up moves (:meth:`FrankyArm.move_to`) are franky ``CartesianMotion``s (Ruckig, absolute).
+- episode set-up moves (:meth:`FrankyArm.move_to`) are franky ``JointMotion``s (Ruckig) to an IK solution of
+  the start pose near the home posture (:meth:`FrankyArm.ik`).
 
 :class:`FrankyCamera` and :class:`SceneClient` talk to the simulator's publisher (frames, episode reset,
 success check); a real arm has neither (its wrist camera is a capture device, its success a person's call).
@@ -57,7 +58,7 @@ HAND_MOUNT = ToolMount(translation=(0.0, 0.0, 0.1034), quat_wxyz=(math.cos(math.
 # Where the arm stands for the franky backend (world = table tag frame): in front of the task area, facing it.
 # G's default corner (RobotPlacement()) leaves the far cup positions out of reach with the Franka hand, whose
 # TCP sits 0.13 m nearer the flange than the UMI gripper's (HAND_MOUNT vs FRANKA_MOUNT).
-FRANKY_PLACEMENT = RobotPlacement(x=0.0, y=-0.6, z=0.0, yaw=math.pi / 2)
+FRANKY_PLACEMENT = RobotPlacement(x=0.0, y=-0.53, z=0.0, yaw=math.pi / 2)
 
 
 def import_franky() -> Any:
@@ -80,7 +81,8 @@ def parse_address(address: str) -> tuple[str, int]:
 @dataclass(frozen=True)
 class FrankyArmConfig:
     """host: the robot's (FCI) address. placement: where the base stands in the world (calibrated or
-    configured). stream_hz: impedance-target rate; stiffness: N/m and Nm/rad. setup_dynamics: franky's
+    configured). stream_hz: impedance-target rate; stiffness: N/m and Nm/rad (posture: per joint, in the
+    Cartesian task's nullspace, as the simulated arm's nullspace pull). setup_dynamics: franky's
     relative dynamics factor for set-up motions. gripper_speed: m/s (the Franka hand's limit is 0.05).
     realtime: require a realtime kernel (``RealtimeConfig.Enforce``; a real FR3 wants it)."""
 
@@ -90,6 +92,7 @@ class FrankyArmConfig:
     stream_hz: float = 200.0
     translational_stiffness: float = 2000.0
     rotational_stiffness: float = 150.0
+    posture_stiffness: float = 10.0  # Nm/rad, nullspace pull towards RobotSpec.home; 0: off
     setup_dynamics: float = 0.15
     gripper_speed: float = 0.05
     gripper_max_width: float = 0.08
@@ -100,6 +103,8 @@ class FrankyArmConfig:
     realtime: bool = False
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.posture_stiffness) and self.posture_stiffness >= 0):
+            raise ValueError(f"posture_stiffness must be >= 0, got {self.posture_stiffness}")
         for name in ("stream_hz", "translational_stiffness", "rotational_stiffness", "setup_dynamics",
                      "gripper_speed", "gripper_max_width", "history_s", "truth_log_s"):
             v = getattr(self, name)
@@ -132,6 +137,7 @@ class FrankyArm:
         self._connected = False
         self._stop_reason: str | None = None
         self._lock = threading.Lock()
+        self._ik_cache: dict[tuple[float, ...], FloatArray] = {}
         # robot_moves: libfranka Move commands, one per control session franky starts (a set-up motion, an
         # impedance tracker; the tracker's torque stop continues its session); impedance_targets: streamed
         # targets; gripper_moves: gripper Move commands
@@ -232,18 +238,67 @@ class FrankyArm:
         return self._stop_reason
 
     # --- set-up (between episodes; through franky motions) ------------------------------------------
+    def ik(self, T_world_tcp: FloatArray, iters: int = 200) -> FloatArray:
+        """Joints (7,) rad that put the TCP at ``T_world_tcp`` with the most room to every joint limit.
+
+        mink IK on the project's FR3 model (:func:`umi_ops.kinematics.robots.build_model`, this arm's placement
+        and tool mount) from the home posture with the wrist roll turned by -90, 0 and +90 deg (the hand's
+        camera side decides which roll suits a pose), each first pulled towards its seed by a posture task,
+        then the pose alone. Raises ValueError when no seed reaches it within 1 mm / 0.5 deg."""
+        import mink
+        import mujoco
+
+        from umi_ops.kinematics.robots import TCP_SITE, build_model
+
+        T = np.asarray(T_world_tcp, dtype=np.float64)
+        key = tuple(np.round(T, 6).ravel())
+        if key in self._ik_cache:
+            return self._ik_cache[key]
+        model = build_model(self.robot, self.T_world_base, mount=self.config.mount)
+        site = model.site(TCP_SITE).id
+        lo, hi = np.array(self.spec.q_min), np.array(self.spec.q_max)
+        best: tuple[float, FloatArray] | None = None
+        for turn in (-math.pi / 2, 0.0, math.pi / 2):
+            seed = np.asarray(self.spec.home, dtype=np.float64).copy()
+            seed[-1] += turn
+            conf = mink.Configuration(model)
+            conf.update(seed)
+            frame = mink.FrameTask(TCP_SITE, "site", position_cost=1.0, orientation_cost=0.5, lm_damping=1e-3)
+            frame.set_target(mink.SE3.from_matrix(T))
+            posture = mink.PostureTask(model, cost=0.3)
+            posture.set_target(seed)
+            limits = [mink.ConfigurationLimit(model, gain=0.5)]
+            for k in range(iters):
+                tasks = [frame, posture] if k < iters // 2 else [frame]
+                conf.integrate_inplace(mink.solve_ik(conf, tasks, 0.1, "daqp", damping=1e-3, limits=limits), 0.1)
+            d = conf.data
+            mujoco.mj_kinematics(model, d)
+            dp = float(np.linalg.norm(d.site_xpos[site] - T[:3, 3]))
+            R = d.site_xmat[site].reshape(3, 3)
+            dr = math.degrees(math.acos(float(np.clip(0.5 * (np.trace(R.T @ T[:3, :3]) - 1.0), -1.0, 1.0))))
+            q = np.asarray(conf.q, dtype=np.float64).copy()
+            margin = float(np.min(np.minimum(q - lo, hi - q)))
+            if dp <= 1e-3 and dr <= 0.5 and (best is None or margin > best[0]):
+                best = (margin, q)
+        if best is None:
+            raise ValueError(f"franky arm: IK does not reach {np.round(T[:3, 3], 3).tolist()} from any seed")
+        self._ik_cache[key] = best[1]
+        return best[1]
+
     def move_to(self, T_world_tcp: FloatArray, width: float | None = None, timeout_s: float = 20.0) -> float:
-        """Move the TCP to ``T_world_tcp`` with a franky ``CartesianMotion`` (and the gripper to ``width``),
-        then resume streaming from there; clears a stop. Returns the remaining position error (m)."""
+        """Move to the joints that reach ``T_world_tcp`` (:meth:`ik`) with a franky ``JointMotion`` (and the
+        gripper to ``width``), then resume streaming from there; clears a stop. A joint motion, not a Cartesian
+        one, so that every episode starts from the same posture (the impedance controller lets the redundant
+        arm's elbow drift). Returns the remaining TCP position error (m)."""
         self._require()
         fr = self._franky
+        q = self.ik(T_world_tcp)
         self._stop_tracking()
         if width is not None:
             self.commands["gripper_moves"] += 1
             self._gripper.move(float(np.clip(width, 0.0, self.config.gripper_max_width)), self.config.gripper_speed)
-        T_base_EE = self._T_base_world @ np.asarray(T_world_tcp, dtype=np.float64) @ self._tcp_T_EE
         self.commands["robot_moves"] += 1
-        self._robot.move(fr.CartesianMotion(fr.Affine(T_base_EE), fr.ReferenceType.Absolute), asynchronous=True)
+        self._robot.move(fr.JointMotion(q.tolist()), asynchronous=True)
         if not self._robot.join_motion(timeout_s):
             self._robot.stop()
             raise TimeoutError(f"franky set-up motion did not finish within {timeout_s:g} s")
@@ -278,9 +333,13 @@ class FrankyArm:
 
     def _start_tracking(self) -> None:
         cfg = self.config
-        self._tracker = self._franky.CartesianImpedanceTracker(
+        fr = self._franky
+        posture = None
+        if cfg.posture_stiffness > 0:  # the redundant elbow is pulled towards the home posture (as SimArm's)
+            posture = fr.PostureTask(np.asarray(self.spec.home, dtype=np.float64), cfg.posture_stiffness)
+        self._tracker = fr.CartesianImpedanceTracker(
             self._robot, translational_stiffness=cfg.translational_stiffness,
-            rotational_stiffness=cfg.rotational_stiffness)
+            rotational_stiffness=cfg.rotational_stiffness, posture_task=posture)
         self.commands["robot_moves"] += 1
         self._streaming.set()
 

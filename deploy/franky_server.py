@@ -28,7 +28,8 @@ model are not what this test is about. A stated limit, as in ``SimWorld``.
 
 Timing: the server paces its 1 kHz physics loop to absolute wall-clock deadlines (franky-sim's own loop
 sleeps 1 ms after each tick and runs at ~94 % of real time); ``stats`` reports the achieved rate.
-Stop it with SIGTERM (or SIGINT) by its pid: it closes its sockets and exits.
+Stop it with SIGTERM (or SIGINT) by its pid: it closes its sockets and exits. Started by
+:func:`franky_sim_server`, it also stops when its starter's process is gone (``--parent-pid``).
 """
 
 from __future__ import annotations
@@ -527,7 +528,7 @@ def franky_sim_server(cfg: FrankyServerConfig | None = None, timeout_s: float = 
     it after 10 s. ``log_path`` keeps its stderr (default: discarded)."""
     cfg = cfg or FrankyServerConfig()
     cmd = [sys.executable, "-m", "deploy.franky_server", "--host", cfg.host, "--port", str(cfg.port), "--task",
-           cfg.task, "--camera-fps", str(cfg.camera_fps), "--seed", str(cfg.seed)]
+           cfg.task, "--camera-fps", str(cfg.camera_fps), "--seed", str(cfg.seed), "--parent-pid", str(os.getpid())]
     if cfg.wrist_size is not None:
         cmd += ["--wrist-size", f"{cfg.wrist_size[0]}x{cfg.wrist_size[1]}"]
     err = open(log_path, "w") if log_path is not None else subprocess.DEVNULL  # noqa: SIM115
@@ -593,6 +594,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--camera-fps", type=float, default=30.0)
     p.add_argument("--wrist-size", default=None, help="WxH of rendered fisheye frames (default: none)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--parent-pid", type=int, default=None,
+                   help="stop when this process is gone (the one that started the server, killed before it could)")
     a = p.parse_args(argv)
     size = None
     if a.wrist_size:
@@ -604,7 +607,22 @@ def main(argv: list[str] | None = None) -> None:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    if a.parent_pid is not None:
+        threading.Thread(target=_watch_parent, args=(a.parent_pid, stop), daemon=True).start()
     serve(cfg, stop, ready=lambda line: print(line, flush=True))
+
+
+def _watch_parent(pid: int, stop: threading.Event) -> None:
+    """Set ``stop`` once process ``pid`` no longer exists (the server runs in its own session: nothing else
+    would end it when its starter is killed)."""
+    while not stop.wait(1.0):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            log.warning("franky_server: parent %d is gone; stopping", pid)
+            stop.set()
+        except PermissionError:
+            pass
 
 
 if __name__ == "__main__":
