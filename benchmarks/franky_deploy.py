@@ -17,13 +17,14 @@ Starts ``python -m deploy.franky_server`` (own process session, stopped by pid),
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 from control_loop import cycle_budget, run  # G's measurements of its simulated arms (this folder)
 
-from deploy.controller import ActionChunk, ControllerConfig, LatencyMatchedController, Observation
+from deploy.controller import ActionChunk, ControllerConfig, LatencyMatchedController, Observation, SafetyStop
 from deploy.evaluation import RolloutConfig, ScriptedRunner, results_table, run_evaluation, setup_episode
 from deploy.franky_backend import FRANKY_PLACEMENT, FrankyCell, calibrate_franky
 from deploy.franky_server import FrankyServerConfig, franky_sim_server, free_loopback_host
@@ -48,7 +49,11 @@ def franky_cycle(address: str, cal: LatencyCalibration, cycles: int = 12) -> dic
     world.sleep(0.3)
     for _ in range(cycles):
         a = time.perf_counter()
-        obs = ctl.get_obs()
+        try:
+            obs = ctl.get_obs()
+        except SafetyStop as e:  # a loaded machine can starve the camera: say so, keep the cycles measured
+            print(f"  franky control cycle stopped: {e}")
+            break
         b = time.perf_counter()
         chunk = policy(obs)
         c = time.perf_counter()
@@ -83,7 +88,11 @@ def franky_tracking(address: str, cal: LatencyCalibration, seconds: float, match
     step_s = []
     while arm.clock() < t0 + seconds:
         a = time.perf_counter()
-        ctl.step(policy)
+        try:
+            ctl.step(policy)
+        except SafetyStop as e:
+            print(f"  franky tracking stopped: {e}")
+            break
         b = time.perf_counter()
         step_s.append(b - a)
         arm.sleep(DT - (b - a))
@@ -105,6 +114,7 @@ def main() -> None:
     arm.connect()
     sim_cal = calibrate_latency(arm, config=CalibrationConfig(duration_s=6.0))
 
+    print(f"load average at the start: {', '.join(f'{v:.1f}' for v in os.getloadavg())} ({os.cpu_count()} CPUs)")
     host = free_loopback_host()
     OUT.mkdir(exist_ok=True)
     with franky_sim_server(FrankyServerConfig(host=host, port=0), log_path=OUT / "franky_server.log") as h:
@@ -162,6 +172,7 @@ def main() -> None:
                   f"p99 {np.percentile(dt, 99) * 1e3:.2f} ms, max {dt.max() * 1e3:.1f} ms; states received in the "
                   f"last second: {n_states}")
             print(f"commands: client {cell.arm.commands}; server {st['counts']}")
+            print(f"load average at the end: {', '.join(f'{v:.1f}' for v in os.getloadavg())}")
         finally:
             FrankyCell.close_all()
 

@@ -29,9 +29,11 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Client, Connection
 from typing import Any, ClassVar
@@ -68,6 +70,20 @@ def import_franky() -> Any:
     except ImportError as e:
         raise ImportError("the franky arm backend needs franky-control: pip install franky-control==2.0.0") from e
     return franky
+
+
+@contextlib.contextmanager
+def keep_scheduling() -> Iterator[None]:
+    """Restore the calling thread's scheduling policy on exit. libfranka makes the thread that constructs a
+    ``Robot`` SCHED_FIFO 99 whenever it may (as root), even with ``RealtimeConfig.Ignore``; a Python thread
+    left so would starve the machine (and every process it spawns inherits it). franky's own control loop
+    thread keeps whatever libfranka gives it."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if os.sched_getscheduler(0) != policy or os.sched_getparam(0).sched_priority != param.sched_priority:
+            os.sched_setscheduler(0, policy, param)
 
 
 def parse_address(address: str) -> tuple[str, int]:
@@ -148,14 +164,19 @@ class FrankyArm:
     def connect(self) -> None:
         if self._connected:
             return
+        with keep_scheduling():
+            self._connect()
+
+    def _connect(self) -> None:
         franky = import_franky()
         self._franky = franky
         cfg = self.config
         rt = franky.RealtimeConfig.Enforce if cfg.realtime else franky.RealtimeConfig.Ignore
-        self._robot = franky.Robot(cfg.host, realtime_config=rt)
-        self._robot.recover_from_errors()
-        self._robot.relative_dynamics_factor = cfg.setup_dynamics
-        self._gripper = franky.Gripper(cfg.host)
+        with keep_scheduling():  # before any thread starts here: threads inherit their creator's policy
+            self._robot = franky.Robot(cfg.host, realtime_config=rt)
+            self._robot.recover_from_errors()
+            self._robot.relative_dynamics_factor = cfg.setup_dynamics
+            self._gripper = franky.Gripper(cfg.host)
         st = self._robot.state
         self._F_T_EE = np.asarray(st.F_T_EE.matrix, dtype=np.float64)
         self._EE_T_tcp = se3.inv(self._F_T_EE) @ self.T_flange_tcp
@@ -185,7 +206,8 @@ class FrankyArm:
     def close(self) -> None:
         if not self._connected:
             return
-        self._stop_tracking()
+        with keep_scheduling():
+            self._stop_tracking()
         self._threads_stop.set()
         for t in self._threads:
             t.join(2.0)
@@ -291,6 +313,10 @@ class FrankyArm:
         one, so that every episode starts from the same posture (the impedance controller lets the redundant
         arm's elbow drift). Returns the remaining TCP position error (m)."""
         self._require()
+        with keep_scheduling():
+            return self._move_to(T_world_tcp, width, timeout_s)
+
+    def _move_to(self, T_world_tcp: FloatArray, width: float | None, timeout_s: float) -> float:
         fr = self._franky
         q = self.ik(T_world_tcp)
         self._stop_tracking()

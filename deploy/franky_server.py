@@ -478,8 +478,10 @@ def _run_paced(server: Any, scene: SceneServer, stop: threading.Event, period: f
         wait = t_next - t1
         if wait > 0:
             time.sleep(wait)
-        elif wait < -0.05:
-            t_next = t1
+        else:  # behind: still let the publisher's threads have the GIL
+            time.sleep(0)
+            if wait < -0.05:
+                t_next = t1
 
 
 # --- starting and stopping it from another process ---------------------------------------------------

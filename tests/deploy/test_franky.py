@@ -7,6 +7,7 @@ over the libfranka protocol, which the server counts.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -46,8 +47,12 @@ def test_client_pose_matches_the_simulator(server: ServerHandle) -> None:
     from deploy.franky_backend import FRANKY_PLACEMENT
     from deploy.tasks import get_deploy_task
 
+    policy = os.sched_getscheduler(0)
     cell = FrankyCell.get(address(server), FRANKY_PLACEMENT)
     arm = cell.arm
+    # libfranka makes a root caller's thread SCHED_FIFO 99; the backend gives it back (else it and every
+    # process it spawns would starve the machine)
+    assert os.sched_getscheduler(0) == policy
     arm.move_to(get_deploy_task("cup_arrangement").start_pose(0))
     T0 = arm.read_state().T_world_tcp
     target = T0.copy()
