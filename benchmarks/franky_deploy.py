@@ -162,13 +162,14 @@ def main() -> None:
             cell = FrankyCell._open[address]
             st = cell.scene.request("stats")
             dt = np.array(cell.arm.loop_dt)
+            dt = dt[dt < 1.0]  # without the pauses of the set-up motions between episodes
             n_states = len(cell.arm.state_history(1.0))
             print("\nfranky timing on this machine")
             print(f"simulator 1 kHz loop: {st['tick_hz']:.1f} Hz achieved, tick period p50 {st['tick_dt_p50_ms']:.3f} ms, "
                   f"p99 {st['tick_dt_p99_ms']:.2f} ms, max {st['tick_dt_max_ms']:.1f} ms, {st['late_ticks']} of "
                   f"{st['ticks']} ticks > 2 ms; tick compute p50 {st['tick_busy_p50_ms']:.3f} ms, "
                   f"p99 {st['tick_busy_p99_ms']:.2f} ms")
-            print(f"client streaming loop ({cell.arm.config.stream_hz:g} Hz): period mean {dt.mean() * 1e3:.2f} ms, "
+            print(f"client streaming loop ({cell.arm.config.stream_hz:g} Hz): period p50 {np.median(dt) * 1e3:.2f} ms, "
                   f"p99 {np.percentile(dt, 99) * 1e3:.2f} ms, max {dt.max() * 1e3:.1f} ms; states received in the "
                   f"last second: {n_states}")
             print(f"commands: client {cell.arm.commands}; server {st['counts']}")
