@@ -193,13 +193,12 @@ def test_calibration_whose_fingers_never_open_says_so(odd_scene: dict[str, Any],
 
 def test_finger_tags_of_an_unknown_gripper_are_named(make_tiny_config: Any, hostile: Any, tmp_path: Path) -> None:
     """A gripper built with tags 24/25, which the tag config does not know: its videos say which tags they
-    saw and its demo says it has no width for that reason (at 320x240, where such small tags decode)."""
+    saw and its demo says it has no width for that reason."""
     from umi_ops.config import TagConfig
     from umi_ops.sim.session import synthesize
 
     root = tmp_path / "umi_data"
-    synthesize(make_tiny_config(root, scene="stranger", width=320, height=240, workers=2,
-                                tags=TagConfig(finger_tag_ids=((24, 25),))))
+    synthesize(make_tiny_config(root, scene="stranger", workers=2, tags=TagConfig(finger_tag_ids=((24, 25),))))
     before = hostile.sha256s(root / "sessions" / "stranger" / "raw_videos")
     run = hostile.run_umi(root, "run", "stranger")
     assert run.returncode == 0, run.stderr[-3000:]
@@ -210,6 +209,7 @@ def test_finger_tags_of_an_unknown_gripper_are_named(make_tiny_config: Any, host
     assert v["GH010001.MP4"]["role"] == "mapping"  # the rest of the scene goes on
     (ep,) = _episodes(root, "GH010003")
     assert not ep["valid"] and "no gripper width known (gripper unknown: tags 24" in ep["reject_reason"]
+    assert "(0,1 and 6,7)" in ep["reject_reason"]
     assert hostile.sha256s(root / "sessions" / "stranger" / "raw_videos") == before
     doc = hostile.run_umi(root, "doctor", "stranger")
     assert "[videos] GH010002.MP4: gripper unknown: tags 24" in doc.stdout

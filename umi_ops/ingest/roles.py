@@ -404,7 +404,7 @@ def _unknown_gripper_reason(f: ContentFeatures, tags: TagConfig) -> str:
     if not frequent:
         return "gripper unknown: no finger tags seen"
     listing = ", ".join(f"{i} in {n}/{f.n_sampled}" for i, n in frequent)
-    pairs = "; ".join(f"{a},{b}" for a, b in tags.finger_tag_ids)
+    pairs = " and ".join(f"{a},{b}" for a, b in tags.finger_tag_ids)
     return (f"gripper unknown: tags {listing} sampled frames are not the finger tags of any configured gripper "
             f"({pairs}): a gripper missing from the tag config")
 
