@@ -1,7 +1,7 @@
 """The arm and camera interfaces the latency-matched controller drives (DESIGN.md section 7).
 
-Two backends implement them: :mod:`deploy.sim_arm` (a MuJoCo arm stepped in simulated time) and,
-later, a franky (Franka FR3) client. The controller sees nothing else of a robot.
+Two backends implement them: :mod:`deploy.sim_arm` (a MuJoCo arm stepped in simulated time) and
+:mod:`deploy.franky_backend` (a Franka FR3 through franky-control). The controller sees nothing else of a robot.
 
 Frames and units (DESIGN.md section 4): metres, radians, seconds. Poses ``T_a_b`` (4x4) map points
 in frame ``b`` to frame ``a``. ``world`` is the table tag frame; ``base`` the arm's base frame; the
@@ -20,12 +20,15 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from umi_ops import se3
+
+if TYPE_CHECKING:
+    from deploy.trajectory import PoseTrajectory, ScalarTrajectory
 
 FloatArray = NDArray[np.float64]
 
@@ -161,3 +164,18 @@ def check_schedule(T_world_tcp: FloatArray | None, width: FloatArray | None, t: 
     for name, a in (("T_world_tcp", T_world_tcp), ("width", width), ("times", t)):
         if a is not None and not np.all(np.isfinite(a)):
             raise ValueError(f"{name} must be finite")
+
+
+def schedule_poses(traj: PoseTrajectory, T_world_tcp: FloatArray, t: FloatArray, now: float, stopped: bool) -> int:
+    """A backend's :meth:`Arm.schedule_waypoints`: validate, then merge into ``traj`` unless the arm is stopped."""
+    T, tt = np.asarray(T_world_tcp, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    check_schedule(T, None, tt)
+    return 0 if stopped else traj.schedule(T, tt, now)
+
+
+def schedule_widths(traj: ScalarTrajectory, width: FloatArray, t: FloatArray, now: float, stopped: bool,
+                    max_width: float) -> int:
+    """A backend's :meth:`Arm.schedule_gripper`: validate, clip to ``[0, max_width]``, merge unless stopped."""
+    w, tt = np.asarray(width, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    check_schedule(None, w, tt)
+    return 0 if stopped else traj.schedule(np.clip(w, 0.0, max_width), tt, now)

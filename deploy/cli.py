@@ -19,6 +19,18 @@ START_SIM_HELP = ("With --robot franky:127.x.y.z: start the local franky-sim ser
                   "for this command when none answers there, and stop it after.")
 
 
+
+def _check_franky_address(robot: str) -> None:
+    """Exit 2 with the reason when ``robot`` is not a usable ``franky:HOST[:PORT]``."""
+    from deploy.franky_backend import parse_address
+
+    try:
+        parse_address(robot)
+    except ValueError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+
+
 def calibrate_latency_command(
     robot: Annotated[str, typer.Option("--robot", help=ROBOT_HELP)] = "ur5e",
     out: Annotated[Path | None, typer.Option("--out", help="Latency file to write "
@@ -34,14 +46,10 @@ def calibrate_latency_command(
     from umi_ops.kinematics.robots import ROBOT_NAMES
 
     if robot.startswith("franky:"):
-        from deploy.franky_backend import calibrate_franky, parse_address
+        from deploy.franky_backend import calibrate_franky
         from deploy.franky_server import franky_session
 
-        try:
-            parse_address(robot)
-        except ValueError as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2) from None
+        _check_franky_address(robot)
         with franky_session(robot, start_sim) as address:
             cal = calibrate_franky(address, duration_s=duration)
         _report(cal, out or default_latency_path("franky", root))
@@ -108,13 +116,7 @@ def deploy_command(
 
     backend = "sim"
     if robot.startswith("franky:"):
-        from deploy.franky_backend import parse_address
-
-        try:
-            parse_address(robot)
-        except ValueError as e:
-            typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2) from None
+        _check_franky_address(robot)
         backend, robot = robot, "franka"
     if robot not in ROBOT_NAMES:
         typer.echo(f"error: unknown robot {robot!r}; known: {', '.join(ROBOT_NAMES)}", err=True)

@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from deploy.arm import ArmState, CameraFrame, FloatArray, check_schedule
+from deploy.arm import ArmState, CameraFrame, FloatArray, schedule_poses, schedule_widths
 from deploy.trajectory import PoseTrajectory, ScalarTrajectory
 from umi_ops import se3
 from umi_ops.kinematics.feasibility import RobotPlacement, default_placement
@@ -224,19 +224,12 @@ class SimArm:
 
     def schedule_waypoints(self, T_world_tcp: FloatArray, t: FloatArray) -> int:
         self._require()
-        T, tt = np.asarray(T_world_tcp, dtype=np.float64), np.asarray(t, dtype=np.float64)
-        check_schedule(T, None, tt)
-        if self._stop_reason is not None:
-            return 0
-        return self._pose_traj.schedule(T, tt, self.clock())
+        return schedule_poses(self._pose_traj, T_world_tcp, t, self.clock(), self._stop_reason is not None)
 
     def schedule_gripper(self, width: FloatArray, t: FloatArray) -> int:
         self._require()
-        w, tt = np.asarray(width, dtype=np.float64), np.asarray(t, dtype=np.float64)
-        check_schedule(None, w, tt)
-        if self._stop_reason is not None:
-            return 0
-        return self._width_traj.schedule(np.clip(w, 0.0, self.config.gripper_max_width), tt, self.clock())
+        return schedule_widths(self._width_traj, width, t, self.clock(), self._stop_reason is not None,
+                               self.config.gripper_max_width)
 
     def stop(self, reason: str) -> None:
         self._require()
