@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -26,6 +27,22 @@ from deploy.latency import CalibrationConfig, calibrate_latency
 from deploy.sim_arm import SimArm, SimArmConfig, SimLatencies
 
 DT, TA, AMP, FREQ = 0.1, 8, 0.03, 0.5
+
+
+def sinusoid(T0: np.ndarray, t0: float) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[Observation], ActionChunk]]:
+    """The tracking target (``AMP`` along x at ``FREQ`` from ``t0``, about pose ``T0``) and a policy that
+    commands it: ``(x_des(t), policy(obs))``."""
+
+    def x_des(t: np.ndarray) -> np.ndarray:
+        return T0[0, 3] + AMP * np.sin(2 * np.pi * FREQ * np.maximum(t - t0, 0.0))
+
+    def policy(obs: Observation) -> ActionChunk:
+        t = obs.t + DT * np.arange(TA)
+        T = np.repeat(T0[None], TA, axis=0)
+        T[:, 0, 3] = x_des(t)
+        return ActionChunk(T_world_tcp=T[None], width=np.full((1, TA), 0.05))
+
+    return x_des, policy
 
 
 def run(robot: str, seconds: float, matching: bool) -> dict[str, float]:
@@ -38,14 +55,7 @@ def run(robot: str, seconds: float, matching: bool) -> dict[str, float]:
     T0 = arm.read_state().T_world_tcp
     t0 = arm.clock() + 0.5
 
-    def x_des(t: np.ndarray) -> np.ndarray:
-        return T0[0, 3] + AMP * np.sin(2 * np.pi * FREQ * np.maximum(t - t0, 0.0))
-
-    def policy(obs: Observation) -> ActionChunk:
-        t = obs.t + DT * np.arange(TA)
-        T = np.repeat(T0[None], TA, axis=0)
-        T[:, 0, 3] = x_des(t)
-        return ActionChunk(T_world_tcp=T[None], width=np.full((1, TA), 0.05))
+    x_des, policy = sinusoid(T0, t0)
 
     ctl = LatencyMatchedController([arm], [arm], [cal], ControllerConfig(policy_dt=DT, latency_matching=matching))
     arm.sleep(0.3)

@@ -22,9 +22,16 @@ import time
 from pathlib import Path
 
 import numpy as np
-from control_loop import cycle_budget, run  # G's measurements of its simulated arms (this folder)
+from control_loop import (  # G's measurements of its simulated arms (this folder)
+    AMP,
+    DT,
+    FREQ,
+    cycle_budget,
+    run,
+    sinusoid,
+)
 
-from deploy.controller import ActionChunk, ControllerConfig, LatencyMatchedController, Observation, SafetyStop
+from deploy.controller import ControllerConfig, LatencyMatchedController, SafetyStop
 from deploy.evaluation import RolloutConfig, ScriptedRunner, results_table, run_evaluation, setup_episode
 from deploy.franky_backend import FRANKY_PLACEMENT, FrankyCell, calibrate_franky
 from deploy.franky_server import FrankyServerConfig, franky_sim_server, free_loopback_host
@@ -34,7 +41,6 @@ from deploy.tasks import get_deploy_task
 from umi_ops.artifacts import write_table_atomic
 
 OUT = Path(__file__).parent / "out"
-DT, TA, AMP, FREQ = 0.1, 8, 0.03, 0.5
 KEYS = ("arm_s", "gripper_s", "camera_s", "proprio_s")
 
 
@@ -75,14 +81,7 @@ def franky_tracking(address: str, cal: LatencyCalibration, seconds: float, match
     T0 = arm.read_state().T_world_tcp
     t0 = arm.clock() + 0.5
 
-    def x_des(t: np.ndarray) -> np.ndarray:
-        return T0[0, 3] + AMP * np.sin(2 * np.pi * FREQ * np.maximum(t - t0, 0.0))
-
-    def policy(obs: Observation) -> ActionChunk:
-        t = obs.t + DT * np.arange(TA)
-        T = np.repeat(T0[None], TA, axis=0)
-        T[:, 0, 3] = x_des(t)
-        return ActionChunk(T_world_tcp=T[None], width=np.full((1, TA), 0.05))
+    x_des, policy = sinusoid(T0, t0)
 
     ctl = LatencyMatchedController([arm], [cell.camera], [cal], ControllerConfig(policy_dt=DT, latency_matching=matching))
     step_s = []
