@@ -185,3 +185,55 @@ def deploy_command(
                                      results[0].qd_max)], Path(out) / "joint_velocity.png")
         typer.echo(f"wrote {path}, {plot}" + (f" and {min(videos, episodes)} video(s) under {Path(out) / 'videos'}"
                                               if videos else ""))
+
+
+def replay_command(
+    scene: Annotated[str, typer.Option("--scene", help="A virtual session under $UMI_DATA/sessions/ (umi synth), "
+                                       "processed by `umi run SCENE`.")],
+    robot: Annotated[str, typer.Option("--robot", help="ur5e or franka (the simulated arm).")] = "ur5e",
+    out: Annotated[Path | None, typer.Option("--out", help="Write results.parquet here.")] = None,
+    speed: Annotated[float | None, typer.Option("--speed", help="Execution speed factor (default: the task's; "
+                                                "cup_arrangement 0.5).")] = None,
+    episode: Annotated[list[str] | None, typer.Option("--episode", help="An episode id to replay (repeat; default "
+                                                      "every valid episode ROBOT can follow).")] = None,
+    root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+) -> None:
+    """Replay SCENE's own demonstration episodes open loop on ROBOT (SLAM trajectory and gripper widths through
+    the latency-matched controller, the objects where the demo found them) and say which do the task."""
+    from tqdm import tqdm
+
+    from deploy.replay import ReplayError, ReplayReport, format_report, replay_scene, replay_table
+    from umi_ops.artifacts import write_table_atomic
+
+    if speed is not None and not speed > 0:
+        typer.echo(f"error: --speed must be > 0, got {speed}", err=True)
+        raise typer.Exit(2)
+    bar: tqdm[None] | None = None
+    ok = 0
+
+    def plan(report: ReplayReport, n: int) -> None:
+        nonlocal bar
+        note = f" ({report.n_infeasible} infeasible for {robot} not run)" if report.n_infeasible else ""
+        typer.echo(f"{scene}: replaying {n} episode(s) of {report.task} on {robot}{note}", err=True)
+        bar = tqdm(total=n, desc=f"replay {scene} on {robot}", unit="episode")
+
+    def progress(done: int, total: int, row: dict[str, object]) -> None:
+        nonlocal ok
+        ok += bool(row["success"])
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(success=f"{ok}/{done}")
+
+    try:
+        report = replay_scene(scene, robot, root, speed=speed, episode_ids=episode, progress=progress, on_plan=plan,
+                              log_fn=lambda m: typer.echo(m, err=True))
+    except (ReplayError, FileNotFoundError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    typer.echo(format_report(report))
+    if out is not None:
+        path = write_table_atomic(replay_table(report.rows), Path(out) / "results.parquet")
+        typer.echo(f"wrote {path}")

@@ -29,6 +29,7 @@ from deploy.sim_arm import SimArmConfig, SimLatencies
 from deploy.sim_world import SimWorld
 from deploy.tasks import DeployTask, get_deploy_task
 from umi_ops import se3
+from umi_ops.kinematics.feasibility import RobotPlacement
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -96,6 +97,18 @@ class EpisodeResult:
     events: list[tuple[float, str]]
 
 
+@dataclass(frozen=True)
+class EpisodeStart:
+    """A given start of an episode instead of the task's seeded draw (the open-loop replay of a recorded demo,
+    :mod:`deploy.replay`): the objects' world poses, per arm the TCP start pose and the base placement (None:
+    the task's), and the task time (at speed 1) the episode may take (None: the task's ``max_duration_s``)."""
+
+    objects: dict[str, FloatArray]
+    start_poses: tuple[FloatArray, ...] | None = None
+    placements: tuple[RobotPlacement, ...] | None = None
+    max_duration_s: float | None = None
+
+
 class PolicyRunner(ABC):
     """What an episode needs of a policy: a fresh per-episode callable and how long to run it."""
 
@@ -125,14 +138,23 @@ def episode_seed(seed: int, episode: int) -> int:
 
 
 def setup_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCalibration], runner: PolicyRunner,
-                  render: bool = False) -> tuple[SimWorld, LatencyMatchedController]:
-    """The episode's world (objects at their seeded initial state, arms at the start pose) and its controller."""
+                  render: bool = False, start: EpisodeStart | None = None) -> tuple[SimWorld, LatencyMatchedController]:
+    """The episode's world (objects at their seeded initial state, arms at the start pose, or what ``start``
+    gives) and its controller."""
     task = cfg.task_def
     s = episode_seed(cfg.seed, episode)
     rng = np.random.default_rng(s)
     if cfg.backend != "sim":
+        if start is not None:
+            raise ValueError(f"a given episode start runs on the simulated arms only, not on {cfg.backend}")
         return _franky_setup(cfg, task, rng, calibrations, runner)
-    arm_cfgs = [SimArmConfig(robot=cfg.robot, placement=task.placement(cfg.robot, i), control_hz=cfg.control_hz)
+    placements = start.placements if start is not None else None
+    poses = start.start_poses if start is not None else None
+    for what, given in (("start poses", poses), ("placements", placements)):
+        if given is not None and len(given) != task.n_arms:
+            raise ValueError(f"{task.name} has {task.n_arms} arm(s), the episode start gives {len(given)} {what}")
+    arm_cfgs = [SimArmConfig(robot=cfg.robot, control_hz=cfg.control_hz,
+                             placement=placements[i] if placements is not None else task.placement(cfg.robot, i))
                 for i in range(task.n_arms)]
     lats = [replace(cfg.latencies, seed=s + i) for i in range(task.n_arms)]
     wrist = runner.wrist_size or cfg.wrist_size
@@ -140,8 +162,8 @@ def setup_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCa
                      wrist_size=wrist if (runner.needs_images or render) else None)
     try:
         for i, arm in enumerate(world.arms):
-            arm.teleport(task.start_pose(i))
-        world.reset(task.sample_objects(rng))
+            arm.teleport(poses[i] if poses is not None else task.start_pose(i))
+        world.reset(start.objects if start is not None else task.sample_objects(rng))
     except Exception:
         world.close()
         raise
@@ -169,18 +191,19 @@ def _franky_setup(cfg: RolloutConfig, task: DeployTask, rng: np.random.Generator
 
 
 def run_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCalibration], runner: PolicyRunner,
-                video: Path | None = None) -> EpisodeResult:
-    """Run episode ``episode`` (seeded from ``cfg.seed``) and check it."""
+                video: Path | None = None, start: EpisodeStart | None = None) -> EpisodeResult:
+    """Run episode ``episode`` (seeded from ``cfg.seed``, or from the given ``start``) and check it."""
     task = cfg.task_def
     s = episode_seed(cfg.seed, episode)
     speed = cfg.run_speed
-    world, ctl = setup_episode(cfg, episode, calibrations, runner, render=video is not None)
+    world, ctl = setup_episode(cfg, episode, calibrations, runner, render=video is not None, start=start)
     try:
         policy, duration = runner.make(task, world, cfg)
         writer = _VideoWriter(video, cfg.video_fps) if video is not None else None
         world.sleep(0.3)  # the first frames arrive
         t_start = world.clock()
-        t_limit = t_start + task.max_duration_s / speed
+        max_s = task.max_duration_s if start is None or start.max_duration_s is None else start.max_duration_s
+        t_limit = t_start + max_s / speed
         cycle = cfg.steps_per_inference * cfg.policy_dt / speed
         next_infer, next_frame = t_start, t_start
         moved = cfg.base_move is None

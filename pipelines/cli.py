@@ -127,10 +127,11 @@ def evaluate(
 
 
 def _register() -> None:
-    from deploy.cli import calibrate_latency_command, deploy_command
+    from deploy.cli import calibrate_latency_command, deploy_command, replay_command
 
     app.command("calibrate-latency")(calibrate_latency_command)
     app.command("deploy")(deploy_command)
+    app.command("replay")(replay_command)
 
 
 _register()
