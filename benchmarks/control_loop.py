@@ -85,7 +85,7 @@ def cycle_budget(robot: str, runner: PolicyRunner, cycles: int = 12) -> dict[str
     parts: dict[str, list[float]] = {"observation": [], "images": [], "inference": [], "scheduling": []}
     try:
         policy, _ = runner.make(cfg.task_def, world, cfg)
-        period = cfg.steps_per_inference * cfg.policy_dt / cfg.run_speed
+        period = runner.steps_for(cfg) * runner.policy_dt / cfg.run_speed
         world.sleep(0.3)
         for _ in range(cycles):
             a = time.perf_counter()

@@ -51,7 +51,7 @@ def franky_cycle(address: str, cal: LatencyCalibration, cycles: int = 12) -> dic
     world, ctl = setup_episode(cfg, 0, [cal], runner)
     parts: dict[str, list[float]] = {"observation": [], "images": [], "inference": [], "scheduling": []}
     policy, _ = runner.make(cfg.task_def, world, cfg)
-    period = cfg.steps_per_inference * cfg.policy_dt / cfg.run_speed
+    period = runner.steps_for(cfg) * runner.policy_dt / cfg.run_speed
     world.sleep(0.3)
     for _ in range(cycles):
         a = time.perf_counter()

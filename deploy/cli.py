@@ -89,8 +89,9 @@ def deploy_command(
                                                  "$UMI_DATA/calibration/latency_<robot>.json).")] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the episodes' initial states.")] = 0,
     videos: Annotated[int, typer.Option("--videos", min=0, help="Episodes to film (with --out).")] = 1,
-    steps_per_inference: Annotated[int, typer.Option("--steps-per-inference", min=1,
-                                                     help="Policy steps executed between inferences.")] = 6,
+    steps_per_inference: Annotated[int | None, typer.Option(
+        "--steps-per-inference", min=1, help="Policy steps executed between inferences, at most the policy's action "
+        "horizon (default: the policy's: scripted 6 of 16, a checkpoint its n_action_steps).")] = None,
     inference_s: Annotated[float, typer.Option("--inference-s", min=0.0, help="Simulated inference time (s) "
                                                "between observing and sending.")] = 0.0,
     base_move: Annotated[str | None, typer.Option("--base-move", help="T,DX,DY: at T s into each episode move "
@@ -155,6 +156,11 @@ def deploy_command(
     cfg = RolloutConfig(task=task, robot=robot, latency_matching=not no_latency_matching, speed=speed,
                         steps_per_inference=steps_per_inference, inference_s=inference_s, base_move=move, seed=seed,
                         backend=backend)
+    try:
+        runner.steps_for(cfg)
+    except ValueError as e:
+        typer.echo(f"error: --steps-per-inference: {e}", err=True)
+        raise typer.Exit(2) from None
     from tqdm import tqdm
 
     bar = tqdm(total=episodes, desc=f"{task} on {robot if backend == 'sim' else backend}", unit="episode")

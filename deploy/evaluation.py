@@ -43,7 +43,10 @@ class RolloutConfig:
     """One evaluation run (every episode shares it but its seed).
 
     policy: "scripted" or a checkpoint directory. speed: execution speed factor (None: the task's).
-    steps_per_inference: policy steps executed between inferences (UMI: 6). inference_s: simulated seconds
+    steps_per_inference: policy steps executed between inferences (None: the runner's,
+    :attr:`PolicyRunner.steps_per_inference`; at most its action horizon). The spacing of the steps and the
+    horizon are the runner's (:attr:`PolicyRunner.policy_dt`, :attr:`PolicyRunner.action_horizon`, a checkpoint's
+    own), not the rollout's. inference_s: simulated seconds
     between observing and sending (the inference time a real loop spends). base_move: (time from the
     episode start in s, dx, dy in m) moves the true robot base unannounced. anchor: the scripted policy's
     "each" (relative, re-perceived) or "first" (absolute-like) table anchor.
@@ -54,9 +57,7 @@ class RolloutConfig:
     policy: str = "scripted"
     latency_matching: bool = True
     speed: float | None = None
-    policy_dt: float = 0.1
-    horizon: int = 16
-    steps_per_inference: int = 6
+    steps_per_inference: int | None = None
     inference_s: float = 0.0
     control_hz: float = 500.0
     latencies: SimLatencies = field(default_factory=SimLatencies)
@@ -72,8 +73,8 @@ class RolloutConfig:
         get_deploy_task(self.task)
         if self.backend != "sim" and not self.backend.startswith("franky:"):
             raise ValueError(f"backend must be 'sim' or 'franky:HOST[:PORT]', got {self.backend!r}")
-        if self.steps_per_inference < 1 or self.horizon < self.steps_per_inference:
-            raise ValueError(f"need 1 <= steps_per_inference <= horizon, got {self.steps_per_inference}, {self.horizon}")
+        if self.steps_per_inference is not None and self.steps_per_inference < 1:
+            raise ValueError(f"steps_per_inference must be >= 1 (or None: the policy's), got {self.steps_per_inference}")
         if self.speed is not None and not (math.isfinite(self.speed) and self.speed > 0):
             raise ValueError(f"speed must be > 0, got {self.speed}")
         if self.inference_s < 0:
@@ -110,13 +111,32 @@ class EpisodeStart:
 
 
 class PolicyRunner(ABC):
-    """What an episode needs of a policy: a fresh per-episode callable and how long to run it."""
+    """What an episode needs of a policy: a fresh per-episode callable and how long to run it, and its timing:
+    ``policy_dt`` seconds (at speed 1) between the steps of its action chunks and between its observation
+    steps, ``action_horizon`` steps per chunk, ``steps_per_inference`` executed between inferences unless the
+    rollout says otherwise. A learned runner takes them from its checkpoint."""
 
     name: str
     needs_images: bool
     obs_horizon: int
-    obs_dt: float = 0.1  # seconds between observation steps
+    policy_dt: float = 0.1
+    action_horizon: int = 16
+    steps_per_inference: int = 6
     wrist_size: tuple[int, int] | None = None  # (width, height) the policy's images come from; None: the config's
+
+    @property
+    def obs_dt(self) -> float:
+        """Seconds between observation steps: the action steps' spacing, as the training samples have them."""
+        return self.policy_dt
+
+    def steps_for(self, cfg: RolloutConfig) -> int:
+        """Policy steps executed between inferences in rollout ``cfg``: its ``steps_per_inference``, else the
+        runner's; ValueError when that is more than the runner's action horizon."""
+        n = cfg.steps_per_inference if cfg.steps_per_inference is not None else self.steps_per_inference
+        if not 1 <= n <= self.action_horizon:
+            raise ValueError(f"{self.name}: steps_per_inference {n} must be in 1..{self.action_horizon}, the policy's "
+                             "action horizon (steps per predicted chunk)")
+        return n
 
     @abstractmethod
     def make(self, task: DeployTask, world: SimWorld, cfg: RolloutConfig) -> tuple[Policy, Callable[[], float]]:
@@ -129,8 +149,15 @@ class ScriptedRunner(PolicyRunner):
     obs_horizon = 2
 
     def make(self, task: DeployTask, world: SimWorld, cfg: RolloutConfig) -> tuple[Policy, Callable[[], float]]:
-        p = ScriptedPolicy(task, world.T_cam_tcp, cfg.policy_dt, cfg.horizon, cfg.run_speed, anchor=cfg.anchor)
+        p = ScriptedPolicy(task, world.T_cam_tcp, self.policy_dt, self.action_horizon, cfg.run_speed, anchor=cfg.anchor)
         return p, lambda: p.duration_s
+
+
+def controller_config(cfg: RolloutConfig, runner: PolicyRunner) -> ControllerConfig:
+    """The controller settings of an episode of ``runner`` in rollout ``cfg``: the runner's step spacing and
+    observation steps, the rollout's speed and latency matching, the task's safety limits."""
+    return ControllerConfig(policy_dt=runner.policy_dt, speed=cfg.run_speed, obs_horizon=runner.obs_horizon,
+                            obs_dt=runner.obs_dt, latency_matching=cfg.latency_matching, safety=cfg.task_def.safety)
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -167,9 +194,7 @@ def setup_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCa
     except Exception:
         world.close()
         raise
-    ctl = LatencyMatchedController(world.arms, world.arms, calibrations, ControllerConfig(
-        policy_dt=cfg.policy_dt, speed=cfg.run_speed, obs_horizon=runner.obs_horizon, obs_dt=runner.obs_dt,
-        latency_matching=cfg.latency_matching, safety=task.safety))
+    ctl = LatencyMatchedController(world.arms, world.arms, calibrations, controller_config(cfg, runner))
     return world, ctl
 
 
@@ -183,9 +208,7 @@ def _franky_setup(cfg: RolloutConfig, task: DeployTask, rng: np.random.Generator
         raise ValueError(f"the franky backend runs one-arm tasks on robot 'franka' without base moves, got "
                          f"{task.name} ({task.n_arms} arms) on {cfg.robot!r}, base_move={cfg.base_move}")
     world = franky_episode(cfg.backend, task, task.sample_objects(rng))
-    ctl = LatencyMatchedController(world.arms, world.cameras, calibrations, ControllerConfig(
-        policy_dt=cfg.policy_dt, speed=cfg.run_speed, obs_horizon=runner.obs_horizon, obs_dt=runner.obs_dt,
-        latency_matching=cfg.latency_matching, safety=task.safety))
+    ctl = LatencyMatchedController(world.arms, world.cameras, calibrations, controller_config(cfg, runner))
     # FrankyWorld has the part of SimWorld that run_episode and the tasks' success checks use
     return cast(SimWorld, world), ctl
 
@@ -196,6 +219,7 @@ def run_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCali
     task = cfg.task_def
     s = episode_seed(cfg.seed, episode)
     speed = cfg.run_speed
+    steps = runner.steps_for(cfg)  # a bad value raises before the world is built
     world, ctl = setup_episode(cfg, episode, calibrations, runner, render=video is not None, start=start)
     try:
         policy, duration = runner.make(task, world, cfg)
@@ -204,7 +228,7 @@ def run_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCali
         t_start = world.clock()
         max_s = task.max_duration_s if start is None or start.max_duration_s is None else start.max_duration_s
         t_limit = t_start + max_s / speed
-        cycle = cfg.steps_per_inference * cfg.policy_dt / speed
+        cycle = steps * runner.policy_dt / speed
         next_infer, next_frame = t_start, t_start
         moved = cfg.base_move is None
         stop_reason = ""
@@ -330,7 +354,9 @@ class _VideoWriter:
 def run_evaluation(cfg: RolloutConfig, episodes: int, calibrations: list[LatencyCalibration], runner: PolicyRunner,
                    out: Path | None = None, videos: int = 1,
                    progress: Callable[[int, dict[str, Any]], None] | None = None) -> list[EpisodeResult]:
-    """``episodes`` seeded episodes; with ``out``, rollout videos of the first ``videos`` under ``out/videos``."""
+    """``episodes`` seeded episodes; with ``out``, rollout videos of the first ``videos`` under ``out/videos``.
+    A ``steps_per_inference`` beyond the runner's action horizon raises ValueError before any episode runs."""
+    runner.steps_for(cfg)
     results = []
     for e in range(episodes):
         video = None

@@ -7,16 +7,18 @@ built it from the dataset:
 
 - images: per camera (``camera_keys``, camera ``i`` = robot ``i``'s wrist) the ``To`` raw fisheye frames
   (H, W, 3) uint8 RGB, centre-cropped and resized (:class:`umi_ops.datasets.images.CropResize`), mirror-swapped
-  when the dataset was, then (n_cams, To, 3, h, w) uint8, as the dataset build wrote them;
+  when the dataset was, through the replay buffer's image codec (JPEG by default:
+  :func:`umi_ops.datasets.zarr_export.stored_image`), then (n_cams, To, 3, h, w) uint8, as training read them;
 - low-dim: :func:`umi_ops.policy.representation.obs_lowdim` of the observation's TCP poses and widths, with
   the episode start (the TCP pose at the episode's first observation) for the ``wrt_start`` rotation.
 
-Observation steps are ``down_sample_steps / fps`` seconds apart (the dataset's step rate), and the simulated
-wrist camera renders at the size of the dataset's source videos (:attr:`LearnedRunner.wrist_size`), so the
-crop sees the same field of view the demonstrations did. The predicted action (Ta, 10 * n_robots) becomes an
-:class:`deploy.controller.ActionChunk` in the checkpoint's action representation; the controller spaces its
-steps ``RolloutConfig.policy_dt / speed`` apart, which should be the dataset's step spacing (a warning says
-when it is not).
+Observation and action steps are ``policy_dt = down_sample_steps / fps`` seconds apart (the training samples'
+step spacing), and the simulated wrist camera renders at the size of the dataset's source videos
+(:attr:`LearnedRunner.wrist_size`), so the crop sees the same field of view the demonstrations did. The predicted
+action (Ta, 10 * n_robots) becomes an :class:`deploy.controller.ActionChunk` in the checkpoint's action
+representation; the controller spaces its steps ``policy_dt / speed`` apart (the rollout has no step spacing of
+its own: :func:`deploy.evaluation.controller_config`) and runs ``n_action_steps`` of them between inferences
+unless the rollout gives ``steps_per_inference`` (at most the action horizon ``Ta``).
 
 The source video size is not recorded in ``dataset_info.json`` nor in the checkpoint: it is read from the
 data root's ``videos`` tables (``artifacts/video_timestamps/<scene>/videos.parquet``, demo videos of the
@@ -27,7 +29,6 @@ dataset's scenes), else from virtual sessions' ``sessions/<scene>/ground_truth/s
 from __future__ import annotations
 
 import json
-import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -41,13 +42,14 @@ from deploy.controller import ActionChunk, Observation
 from deploy.evaluation import PolicyRunner, RolloutConfig
 from deploy.sim_world import SimWorld
 from deploy.tasks import DeployTask
+from umi_ops.datasets.config import DatasetConfig
 from umi_ops.datasets.images import ImagePrep
+from umi_ops.datasets.zarr_export import stored_image
 from umi_ops.policy.checkpoint import load_policy, read_checkpoint_config
 from umi_ops.policy.representation import ActionRepr, check_repr, layout, obs_lowdim
 
 __all__ = ["LearnedPolicy", "LearnedRunner", "source_video_size"]
 
-log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 Image = NDArray[np.uint8]
 DATASET_INFO = "dataset_info.json"
@@ -149,7 +151,7 @@ class LearnedPolicy:
                 if img is None:
                     raise ValueError(f"camera {c} (robot {robot}) step {k}: the frame carries no image (the world "
                                      "renders no wrist images; a learned policy needs them)")
-                imgs.append(r.prep(img).transpose(2, 0, 1))  # (3, h, w)
+                imgs.append(stored_image(r.prep(img), r.image_codec, r.jpeg_quality).transpose(2, 0, 1))  # (3, h, w)
             cams.append(np.stack(imgs))  # (To, 3, h, w)
         images = np.stack(cams)[None]  # (1, n_cams, To, 3, h, w)
         T = np.stack([ro.T_world_tcp for ro in obs.robots])  # (n_robots, To, 4, 4)
@@ -183,6 +185,8 @@ class LearnedRunner(PolicyRunner):
     ``seed``: with the episode, seeds the diffusion noise (the same seed and episode give the same actions).
     ``dataset_dir``: the training dataset (None: the one ``config.json`` names); ``wrist_size``: (width, height)
     of the wrist images (None: the dataset's source video size, :func:`source_video_size`).
+    Timing from the checkpoint: ``policy_dt`` = ``down_sample_steps / fps`` of its training samples,
+    ``action_horizon`` its ``Ta``, ``steps_per_inference`` its ``n_action_steps``.
     """
 
     needs_images = True
@@ -209,6 +213,7 @@ class LearnedRunner(PolicyRunner):
         self.n_cameras = c.n_cameras
         self.obs_horizon = c.obs_horizon
         self.action_horizon = c.action_horizon
+        self.steps_per_inference = c.n_action_steps
         self.action_repr: ActionRepr = check_repr(c.action_repr)
         self.include_wrt_start = bool(data.get("include_wrt_start", True))
         keys = [str(k) for k in data.get("camera_keys", [f"camera{i}_rgb" for i in range(c.n_cameras)])]
@@ -239,13 +244,16 @@ class LearnedRunner(PolicyRunner):
         self.image_hw = (h, w)
         self.mirror_swap = bool(build.get("mirror_swap", False))
         self.prep = ImagePrep(w, h, self.mirror_swap, build.get("mirror_polygons"))
+        # the replay buffer's image codec: JPEG's loss is part of what the policy was trained on
+        self.image_codec = str(build.get("zarr_image_codec", DatasetConfig.zarr_image_codec))
+        self.jpeg_quality = int(build.get("jpeg_quality", DatasetConfig.jpeg_quality))
 
         fps = data.get("fps") or info.get("fps")
         if not fps or float(fps) <= 0:
             raise ValueError(f"checkpoint {root}: no step rate (fps) in its config.json nor in {info_path}")
         self.fps = float(fps)
         self.down_sample_steps = int(data.get("down_sample_steps", 1))
-        self.obs_dt = self.down_sample_steps / self.fps  # s between observation (and action) steps
+        self.policy_dt = self.down_sample_steps / self.fps  # s between action (and observation) steps
         self.wrist_size = ((int(wrist_size[0]), int(wrist_size[1])) if wrist_size is not None
                            else source_video_size(ds_dir, info))
 
@@ -258,12 +266,6 @@ class LearnedRunner(PolicyRunner):
         if self.n_robots != task.n_arms or self.n_cameras != task.n_arms:
             raise ValueError(f"checkpoint {self.checkpoint_dir}: trained for {self.n_robots} robot(s) with "
                              f"{self.n_cameras} camera(s), but task {task.name!r} has {task.n_arms} arm(s)")
-        if abs(cfg.policy_dt - self.obs_dt) > 1e-6 * self.obs_dt:
-            log.warning("%s: actions are %.4f s apart in the dataset, the rollout spaces them policy_dt = %.4f s "
-                        "(at speed 1)", self.name, self.obs_dt, cfg.policy_dt)
-        if cfg.steps_per_inference > self.action_horizon:
-            log.warning("%s: steps_per_inference %d exceeds the predicted %d steps; the arm holds the last one",
-                        self.name, cfg.steps_per_inference, self.action_horizon)
         self.model.eval()  # centre crop, no augmentation
         gen = torch.Generator(device=self.device).manual_seed(self._episode_seed(world))
         policy = LearnedPolicy(self, gen)

@@ -29,10 +29,11 @@ FloatArray = np.ndarray
 
 
 class ScriptedPolicy:
-    """Follows ``task``'s plan at ``speed`` (plan seconds per controller second); step ``k`` of a chunk is
-    ``policy_dt`` plan seconds after step ``k - 1`` (the controller spaces them ``policy_dt / speed`` apart)."""
+    """Follows ``task``'s plan at ``speed`` (plan seconds per controller second); a chunk has ``horizon`` steps,
+    step ``k`` ``policy_dt`` plan seconds after step ``k - 1`` (the controller spaces them ``policy_dt / speed``
+    apart); :class:`deploy.evaluation.ScriptedRunner` gives its own ``policy_dt`` and ``action_horizon``."""
 
-    def __init__(self, task: DeployTask, T_cam_tcp: FloatArray, policy_dt: float = 0.1, horizon: int = 16,
+    def __init__(self, task: DeployTask, T_cam_tcp: FloatArray, policy_dt: float, horizon: int,
                  speed: float = 1.0, anchor: Literal["each", "first"] = "each") -> None:
         if anchor not in ("each", "first"):
             raise ValueError(f"anchor must be 'each' or 'first', got {anchor!r}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import av
 import numpy as np
@@ -40,13 +40,13 @@ ROLLOUT = RolloutConfig(task="cup_arrangement", robot="ur5e", speed=2.0, settle_
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
-def _write_video(path: Path, n: int, rng: np.random.Generator) -> None:
+def _write_video(path: Path, n: int, rng: np.random.Generator, fps: int = FPS) -> None:
     """An MP4 of ``n`` frames at SOURCE: a colour gradient whose brightness follows the frame, plus noise."""
     w, h = SOURCE
     path.parent.mkdir(parents=True, exist_ok=True)
     yy, xx = np.mgrid[0:h, 0:w]
     with av.open(str(path), mode="w") as c:
-        s = c.add_stream("libx264", rate=FPS)
+        s = c.add_stream("libx264", rate=fps)
         s.width, s.height, s.pix_fmt = w, h, "yuv420p"
         for k in range(n):
             img = np.stack([xx * 200 // w, yy * 200 // h, np.full_like(xx, 10 + 12 * k)], axis=-1)
@@ -57,9 +57,10 @@ def _write_video(path: Path, n: int, rng: np.random.Generator) -> None:
             c.mux(p)
 
 
-def _make_checkpoint(root: Path, scene: str, n_robots: int, max_steps: int) -> Path:
+def _build(root: Path, scene: str, n_robots: int, *, fps: int = FPS, mirror_swap: bool = True,
+           image_codec: Literal["jpeg", "blosc", "none"] = "blosc") -> tuple[Path, pa.Table, pa.Table]:
     """Demo videos and their ``videos`` table under the data root ``root``, episodes near the task's start
-    pose, a dataset built from them (mirror swap on) and a checkpoint trained ``max_steps`` steps."""
+    pose at ``fps`` steps per second, and a dataset built from them; returns (dataset folder, steps, videos)."""
     rng = np.random.default_rng(n_robots)
     T0 = get_deploy_task("cup_arrangement").start_pose(0)
     n_frames = sum(LENGTHS)
@@ -67,10 +68,10 @@ def _make_checkpoint(root: Path, scene: str, n_robots: int, max_steps: int) -> P
     for r in range(n_robots):
         vid = f"{scene}/demo_cam{r}"
         path = root / "sessions" / scene / "raw_videos" / f"demo_cam{r}.mp4"
-        _write_video(path, n_frames, rng)
+        _write_video(path, n_frames, rng, fps)
         vids.append(vid)
         video_rows.append({"scene": scene, "video_id": vid, "file_name": path.name, "path": str(path),
-                           "width": SOURCE[0], "height": SOURCE[1], "fps": float(FPS), "n_frames": n_frames,
+                           "width": SOURCE[0], "height": SOURCE[1], "fps": float(fps), "n_frames": n_frames,
                            "role": "demo", "status": "ok"})
     vt = pa.Table.from_pylist(video_rows, schema=VIDEOS_SCHEMA)
     (root / "artifacts" / "video_timestamps" / scene).mkdir(parents=True, exist_ok=True)
@@ -79,7 +80,7 @@ def _make_checkpoint(root: Path, scene: str, n_robots: int, max_steps: int) -> P
     frame = 0
     for e, n in enumerate(LENGTHS):
         eid = f"{scene}/demo0-{e}"
-        t = 1_000_000_000 * (10 * e + 1) + np.arange(n, dtype=np.int64) * (1_000_000_000 // FPS)
+        t = 1_000_000_000 * (10 * e + 1) + np.arange(n, dtype=np.int64) * (1_000_000_000 // fps)
         eps.append({"scene": scene, "episode_id": eid, "n_grippers": n_robots, "video_ids": ",".join(vids),
                     "start_t_ns": int(t[0]), "end_t_ns": int(t[-1]), "duration_s": (t[-1] - t[0]) * 1e-9,
                     "n_steps": n, "valid": True})
@@ -87,21 +88,33 @@ def _make_checkpoint(root: Path, scene: str, n_robots: int, max_steps: int) -> P
             for r in range(n_robots):
                 d = np.array([0.004 * k * (1 - 2 * r), 0.002 * k, -0.003 * k]) + rng.normal(scale=5e-4, size=3)
                 T = se3.make_T(Rotation.from_rotvec([0.0, 0.0, 0.01 * k + 0.3 * e]).as_matrix() @ T0[:3, :3],
-                               T0[:3, 3] + d + [0.1 * r, 0.0, 0.0])
+                               T0[:3, 3] + d + [0.3 * r, 0.0, 0.0])
                 row = {"episode_id": eid, "step_idx": k, "robot_idx": r, "t_ns": int(t[k]), "video_id": vids[r],
                        "frame_idx": frame + k, "gripper_width": 0.07 - 0.002 * k}
                 row.update({c: float(v[0]) for c, v in se3.pose_columns("tcp", T[None]).items()})
                 steps.append(row)
         frame += n
     ds = root / "artifacts" / "training_dataset" / scene
-    build_dataset(pa.Table.from_pylist(eps, schema=EPISODES_SCHEMA), pa.Table.from_pylist(steps, schema=STEPS_SCHEMA),
-                  vt, ds, DatasetConfig(image_width=IMAGE, image_height=IMAGE, mirror_swap=True, export_lerobot=False,
-                                        zarr_image_codec="blosc"))
+    steps_t = pa.Table.from_pylist(steps, schema=STEPS_SCHEMA)
+    build_dataset(pa.Table.from_pylist(eps, schema=EPISODES_SCHEMA), steps_t, vt, ds,
+                  DatasetConfig(image_width=IMAGE, image_height=IMAGE, mirror_swap=mirror_swap, export_lerobot=False,
+                                zarr_image_codec=image_codec))
+    return ds, steps_t, vt
+
+
+def _train(ds: Path, out: Path, max_steps: int, down_sample_steps: int | None = None) -> Path:
+    """A checkpoint of ``ds`` trained ``max_steps`` steps (Ta 8, 6 steps executed) into ``out``."""
     cfg = TrainConfig(max_steps=max_steps, batch_size=4, warmup_steps=1, val_fraction=0.0, checkpoint_every=max_steps,
-                      log_every=1, action_horizon=8, n_action_steps=4, device="cpu", policy_overrides=TINY)
-    out = root / "checkpoints" / f"{scene}_ckpt"
+                      log_every=1, action_horizon=8, n_action_steps=6, down_sample_steps=down_sample_steps,
+                      device="cpu", policy_overrides=TINY)
     train(ds, out, cfg, progress=False)
     return out
+
+
+def _make_checkpoint(root: Path, scene: str, n_robots: int, max_steps: int) -> Path:
+    """A dataset built by :func:`_build` (mirror swap on) and a checkpoint trained ``max_steps`` steps."""
+    ds, _, _ = _build(root, scene, n_robots)
+    return _train(ds, root / "checkpoints" / f"{scene}_ckpt", max_steps)
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +160,8 @@ class RecordingRunner(LearnedRunner):
 def test_learned_episode(checkpoint: Path, calibration: LatencyCalibration) -> None:
     runner = RecordingRunner(checkpoint, seed=7)
     assert runner.name == f"learned:{checkpoint.name}" and runner.needs_images
-    assert runner.obs_horizon == 2 and runner.obs_dt == pytest.approx(1.0 / FPS)
+    assert runner.obs_horizon == 2 and runner.obs_dt == runner.policy_dt == pytest.approx(1.0 / FPS)
+    assert (runner.action_horizon, runner.steps_per_inference) == (8, 6)  # the checkpoint's Ta and n_action_steps
     assert runner.wrist_size == SOURCE  # found in the data root's videos table
     res = run_episode(ROLLOUT, 0, [calibration], runner)
 
@@ -157,7 +171,8 @@ def test_learned_episode(checkpoint: Path, calibration: LatencyCalibration) -> N
     assert results_table([row]).num_rows == 1
     assert len(runner.policies) == 1
     policy = runner.policies[0]
-    # the controller ran the whole episode: about max_duration / speed / (6 steps * 0.1 s / speed) inferences
+    # the controller ran the whole episode: about max_duration / speed / (the checkpoint's 6 steps * 0.1 s / speed)
+    # inferences
     assert len(runner.calls) >= 10 and policy.n_calls == len(runner.calls)
     for obs, chunk in runner.calls:
         assert chunk.T_world_tcp.shape == (1, 8, 4, 4) and chunk.width.shape == (1, 8)

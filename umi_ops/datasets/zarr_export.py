@@ -32,7 +32,8 @@ from numcodecs.abc import Codec
 from numcodecs.compat import ensure_contiguous_ndarray, ndarray_copy
 from numpy.typing import NDArray
 
-__all__ = ["JpegCodec", "ReplayBufferWriter", "lowdim_keys", "read_replay_buffer", "register_jpeg_codec"]
+__all__ = ["JpegCodec", "ReplayBufferWriter", "lowdim_keys", "read_replay_buffer", "register_jpeg_codec",
+           "stored_image"]
 
 
 class JpegCodec(Codec):  # type: ignore[misc]
@@ -96,6 +97,18 @@ def _image_compressor(kind: str, quality: int) -> Any:
     if kind == "blosc":
         return numcodecs.Blosc(cname="zstd", clevel=5, shuffle=numcodecs.Blosc.NOSHUFFLE)
     return None
+
+
+def stored_image(image: NDArray[np.uint8], image_codec: str, jpeg_quality: int) -> NDArray[np.uint8]:
+    """``image`` (H, W, 3) uint8 as a reader of a replay buffer written with ``image_codec`` gets it back: through
+    JPEG at ``jpeg_quality`` (encoded as the writer does, decoded by the codec a reader resolves for its id) for
+    "jpeg", unchanged for the lossless ones. A deployed policy sees its images so, as it was trained on them."""
+    comp = _image_compressor(image_codec, jpeg_quality)
+    if not isinstance(comp, JpegCodec):
+        return image
+    reader = numcodecs.get_codec(comp.get_config())
+    out = np.asarray(reader.decode(comp.encode(image)), dtype=np.uint8)
+    return out.reshape(image.shape)
 
 
 class ReplayBufferWriter:
