@@ -47,10 +47,6 @@ def yaw_of(T: FloatArray) -> float:
     return math.atan2(T[1, 0], T[0, 0])
 
 
-def wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 @dataclass(frozen=True)
 class TaskOutcome:
     success: bool
@@ -115,37 +111,28 @@ class CupArrangementTask:
         return RobotPlacement()
 
     def start_pose(self, arm: int) -> FloatArray:
-        return key(np.array([0.02, -0.12, 0.22]), 0.25, 0.75, 0.07).T
+        (x, y, z), yaw, pitch, width = cup.START
+        return key(np.array([x, y, z]), yaw, pitch, width).T
 
     def sample_objects(self, rng: np.random.Generator) -> dict[str, FloatArray]:
-        # the demonstrations' ranges (umi_ops.sim.tasks.cup_arrangement) where both arms reach comfortably
-        cup_xy = np.array([rng.uniform(-0.22, -0.1), rng.uniform(0.04, 0.16)])
-        saucer_xy = np.array([rng.uniform(0.12, 0.22), rng.uniform(0.02, 0.14)])
-        psi = rng.uniform(-math.pi, math.pi)
-        return {"cup": se3.make_T(Rotation.from_euler("z", psi), np.array([*cup_xy, 0.0])),
-                "saucer": se3.translation(float(saucer_xy[0]), float(saucer_xy[1]), 0.0)}
+        return cup.sample_objects(rng)  # the demonstrations' own distribution
 
     def plan(self, start: list[FloatArray], width: list[float], objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
         T0 = start[0]
         c, s = objects["cup"], objects["saucer"]
         cup_xy, saucer_xy = c[:2, 3], s[:2, 3]
-        d = cup_xy - T0[:2, 3]
-        a_ref = math.atan2(-d[0], d[1])  # look from the start towards the cup
-        delta = wrap(cup.HANDLE_GOAL_YAW - yaw_of(c))
-        a_g = a_ref - 0.5 * delta  # share the turn between grasp and place, each within a quarter turn
-        a_p = a_g + delta
+        delta = cup.handle_turn(c)
+        _, a_g, a_p = cup.headings(T0[:2, 3], c, delta)  # share the turn between grasp and place
         pitch = 1.0
-        grasp_z = 2 * cup.CUP_HALF_HEIGHT - 0.028
-        place_z = 2 * cup.SAUCER_HALF_HEIGHT + grasp_z + 0.004
         look_g = np.array([-math.sin(a_g), math.cos(a_g), 0.0])
         look_p = np.array([-math.sin(a_p), math.cos(a_p), 0.0])
-        top = np.array([*cup_xy, grasp_z])
+        top = np.array([*cup_xy, cup.GRASP_Z])
         pre = top - 0.05 * look_g + np.array([0.0, 0.0, 0.07])
         lift = top + np.array([0.0, 0.0, 0.1])
-        over = np.array([*saucer_xy, place_z + 0.08])
-        place = np.array([*saucer_xy, place_z])
+        over = np.array([*saucer_xy, cup.PLACE_Z + 0.08])
+        place = np.array([*saucer_xy, cup.PLACE_Z])
         retreat = place - 0.08 * look_p + np.array([0.0, 0.0, 0.12])
-        w_open, w_grip = 0.078, 2 * cup.CUP_RADIUS - 0.003
+        w_open, w_grip = cup.W_OPEN, cup.W_GRIP
         mid = 0.5 * (lift + over)
         keys = [
             PoseKey(T0, width[0], hold=0.1),
@@ -168,7 +155,7 @@ class CupArrangementTask:
         off = float(np.linalg.norm(c[:2, 3] - s[:2, 3]))
         on_saucer = off < cup.SAUCER_RADIUS - cup.CUP_RADIUS + 0.012 and c[2, 3] > s[2, 3] + 0.005 \
             and c[2, 3] < s[2, 3] + 0.03
-        handle = wrap(yaw_of(c) - cup.HANDLE_GOAL_YAW)
+        handle = cup.wrap(yaw_of(c) - cup.HANDLE_GOAL_YAW)
         checks = {"released": "cup" not in held, "upright": tilt < UPRIGHT_TOL, "on the saucer": on_saucer,
                   "handle left": abs(handle) < HANDLE_TOL}
         ok = all(checks.values())

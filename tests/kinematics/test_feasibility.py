@@ -156,25 +156,22 @@ def test_placement_and_config_from_dict() -> None:
         robot_spec("kuka")
 
 
-def _demo(index: int) -> tuple[np.ndarray, np.ndarray, bool]:
+def _demo(index: int) -> tuple[np.ndarray, np.ndarray, float]:
     task = get_task("cup_arrangement")
     plan = task.plan_demo(np.random.default_rng(index), index, 1, GripperGeometry().T_cam_tcp)
     traj = plan.trajectories[0]
     t = np.arange(0.0, traj.duration, 0.1)  # 10 Hz
-    return traj.T_world_tcp(t), t, bool(plan.info["handle_started_away"])
+    return traj.T_world_tcp(t), t, float(plan.info["turn"])
 
 
-# Ground truth at the default placement, speed 1.0 and 0.5 (demo index -> feasible); "half turn" demos
-# (handle_started_away) turn the gripper ~180 deg to put the handle to the left. Why the others fail:
-# - UR5e demos 2 and 6 (half turn): the forearm touches the gripper during the turn (self-collision);
-# - FR3 demos 2 and 6 (half turn): the turn leads to poses out of the FR3's reach within its joint limits
-#   (no IK solution from 60 random seeds; at 1x demo 6 fails one step earlier, on joint 4 speed);
-#   FR3 demo 0 (half turn) at 1x: joint 1 runs into its limit during the turn;
-# - FR3 demo 5 (short way): the wrist must turn close to joint 7's +-173 deg limit on the way to the cup,
-#   too fast at 1x (velocity), against joint 6's limit at 0.5x.
+# Ground truth at the default placement, speed 1.0 and 0.5 (demo index -> feasible). The demonstrator shares
+# the handle's turn between the grasp and the carry (umi_ops.sim.tasks.cup_arrangement), so at the deployment
+# speed (0.5x) both arms follow every demo. At the demo's own speed the demos with the largest turns fail:
+# - UR5e demos 2 and 4 (turns of 2.5 rad): the wrist (wrist_3) would turn faster than its limit;
+# - FR3 demo 2: joint 1 runs into its limit at the end of the retreat.
 _EXPECTED = {
-    ("ur5e", 1.0): {0, 1, 3, 4, 5, 7}, ("ur5e", 0.5): {0, 1, 3, 4, 5, 7},
-    ("franka", 1.0): {1, 3, 4, 7}, ("franka", 0.5): {0, 1, 3, 4, 7},
+    ("ur5e", 1.0): {0, 1, 3, 5, 6, 7}, ("ur5e", 0.5): set(range(8)),
+    ("franka", 1.0): {0, 1, 3, 4, 5, 6, 7}, ("franka", 0.5): set(range(8)),
 }
 _PHYSICAL = ("cannot follow within the joint velocity limits", "out of reach", "joint limit", "collision")
 
@@ -184,7 +181,7 @@ _PHYSICAL = ("cannot follow within the joint velocity limits", "out of reach", "
 def test_default_placement_on_default_demos(robot: str, speed: float) -> None:
     """Ground-truth cup demos at the default placement: which ones pass, and that failures are physical.
 
-    Every short-way demo passes on the UR5e; a failure is always mid-demo (the start pose is reachable)
+    Every demo whose turn is under 2 rad passes; a failure is always mid-demo (the start pose is reachable)
     with a physical reason (speed within the joint limits, reach, joint limit, collision) that names the
     robot, and never a joint velocity spike (the IK is speed-limited: a spike would be a jump between
     IK branches).
@@ -192,14 +189,13 @@ def test_default_placement_on_default_demos(robot: str, speed: float) -> None:
     cfg = FeasibilityConfig(speed=speed)
     feasible = set()
     for i in range(8):
-        T, t, away = _demo(i)
+        T, t, turn = _demo(i)
         res = check_trajectory(robot, T, t, config=cfg)
         assert res.max_velocity_fraction <= cfg.velocity_fraction + 1e-6, f"demo {i}"
         if res.feasible:
             feasible.add(i)
             continue
-        if robot == "ur5e":
-            assert away, f"demo {i} (short way): {res.reason}"
+        assert abs(turn) > 2.0, f"demo {i} (turn {turn:.2f} rad): {res.reason}"
         assert res.step is not None and res.step > 0, f"demo {i}: {res.reason}"
         assert res.reason is not None and res.reason.startswith(f"{robot}: step {res.step}")
         assert any(p in res.reason for p in _PHYSICAL), f"demo {i}: {res.reason}"

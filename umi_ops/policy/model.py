@@ -74,6 +74,9 @@ class PolicyConfig:
     beta_end: float = 0.02
     prediction_type: str = "epsilon"
     clip_sample: bool = True
+    # Noisy copies of each sample's action per training step, each with its own timestep and noise, all
+    # conditioned on one encoding of the observation: more denoising targets per (costly) image encoding.
+    noise_samples: int = 1
     crop_ratio: float = 0.95
     rotation_deg: float = 5.0
     color_jitter: tuple[float, float, float, float] = (0.3, 0.4, 0.5, 0.08)
@@ -82,7 +85,7 @@ class PolicyConfig:
         self.unet_channels = tuple(int(c) for c in self.unet_channels)
         self.color_jitter = tuple(float(j) for j in self.color_jitter)  # type: ignore[assignment]
         for name in ("action_dim", "lowdim_dim", "n_cameras", "n_robots", "obs_horizon", "action_horizon",
-                     "n_action_steps", "image_size", "num_train_timesteps", "num_inference_steps"):
+                     "n_action_steps", "image_size", "num_train_timesteps", "num_inference_steps", "noise_samples"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
@@ -301,6 +304,9 @@ class DiffusionPolicy(nn.Module):
         nlow = norm.normalize("lowdim", lowdim.to(dev).float())
         naction = norm.normalize("action", action.to(dev).float())  # (B, Ta, Da)
         cond = self.encode_obs(images, nlow, generator)
+        if c.noise_samples > 1:  # (B * K, ...): K noisy copies of each action on one observation encoding
+            cond = cond.repeat_interleave(c.noise_samples, dim=0)
+            naction = naction.repeat_interleave(c.noise_samples, dim=0)
         b = naction.shape[0]
         gdev = generator.device if generator is not None else torch.device("cpu")
         noise = torch.randn(naction.shape, generator=generator, device=gdev).to(dev)
