@@ -64,6 +64,7 @@ class RolloutConfig:
     base_move: tuple[float, float, float] | None = None
     anchor: Literal["each", "first"] = "each"
     seed: int = 0
+    scene_seed: int | None = None  # the simulated room (None: the policy's, PolicyRunner.scene_seed, else seed)
     wrist_size: tuple[int, int] = (320, 240)
     video_fps: float = 10.0
     settle_s: float = 1.0
@@ -123,6 +124,7 @@ class PolicyRunner(ABC):
     action_horizon: int = 16
     steps_per_inference: int = 6
     wrist_size: tuple[int, int] | None = None  # (width, height) the policy's images come from; None: the config's
+    scene_seed: int | None = None  # the simulated room the policy was taught in (None: the run's seed)
 
     @property
     def obs_dt(self) -> float:
@@ -160,6 +162,14 @@ def controller_config(cfg: RolloutConfig, runner: PolicyRunner) -> ControllerCon
                             obs_dt=runner.obs_dt, latency_matching=cfg.latency_matching, safety=cfg.task_def.safety)
 
 
+def world_seed(cfg: RolloutConfig, runner: PolicyRunner) -> int:
+    """The seed of the simulated room: the config's ``scene_seed``, else the room the policy was taught in
+    (a learned policy's demonstrations), else the run's ``seed``."""
+    if cfg.scene_seed is not None:
+        return cfg.scene_seed
+    return runner.scene_seed if runner.scene_seed is not None else cfg.seed
+
+
 def episode_seed(seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 
@@ -185,7 +195,7 @@ def setup_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCa
                 for i in range(task.n_arms)]
     lats = [replace(cfg.latencies, seed=s + i) for i in range(task.n_arms)]
     wrist = runner.wrist_size or cfg.wrist_size
-    world = SimWorld(task.sim_task, task.grippables, arm_cfgs, lats, seed=cfg.seed,
+    world = SimWorld(task.sim_task, task.grippables, arm_cfgs, lats, seed=world_seed(cfg, runner),
                      wrist_size=wrist if (runner.needs_images or render) else None)
     try:
         for i, arm in enumerate(world.arms):

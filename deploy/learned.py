@@ -48,7 +48,7 @@ from umi_ops.datasets.zarr_export import stored_image
 from umi_ops.policy.checkpoint import load_policy, read_checkpoint_config
 from umi_ops.policy.representation import ActionRepr, check_repr, layout, obs_lowdim
 
-__all__ = ["LearnedPolicy", "LearnedRunner", "source_video_size"]
+__all__ = ["LearnedPolicy", "LearnedRunner", "source_scene_seed", "source_video_size"]
 
 FloatArray = NDArray[np.float64]
 Image = NDArray[np.uint8]
@@ -114,6 +114,30 @@ def source_video_size(dataset_dir: Path | str, info: dict[str, Any] | None = Non
                                               else f"no scene listed in {dataset_dir / 'episodes.parquet'}")
     raise ValueError(f"{dataset_dir}: the source video size is not recorded in {DATASET_INFO}, and no demo video "
                      f"size was found ({where}); give wrist_size=(width, height)")
+
+
+def source_scene_seed(dataset_dir: Path | str, info: dict[str, Any] | None = None) -> int | None:
+    """The seed of the virtual room the dataset's demonstrations were recorded in (``seed`` of
+    ``sessions/<scene>/ground_truth/session.json``), so that a simulated deployment happens in the same
+    room (textures, furniture, cup) as the demonstrations; None when no scene of the dataset is a virtual
+    session. Raises ValueError when its virtual scenes come from several rooms (give ``scene_seed``)."""
+    dataset_dir = Path(dataset_dir)
+    if info is None:
+        info = json.loads((dataset_dir / DATASET_INFO).read_text())
+    root = _data_root(dataset_dir.resolve())
+    if root is None:
+        return None
+    seeds: dict[int, str] = {}
+    for scene in _dataset_scenes(dataset_dir, info):
+        manifest = root / "sessions" / scene / "ground_truth" / "session.json"
+        if manifest.is_file():
+            seed = json.loads(manifest.read_text()).get("seed")
+            if seed is not None:
+                seeds.setdefault(int(seed), scene)
+    if len(seeds) > 1:
+        rooms = ", ".join(f"seed {k} ({v})" for k, v in seeds.items())
+        raise ValueError(f"{dataset_dir}: the virtual scenes come from several rooms ({rooms}); give scene_seed")
+    return next(iter(seeds)) if seeds else None
 
 
 class LearnedPolicy:
@@ -183,7 +207,8 @@ class LearnedRunner(PolicyRunner):
 
     ``device``: where the model runs; ``num_inference_steps``: DDIM steps (None: the checkpoint's);
     ``seed``: with the episode, seeds the diffusion noise (the same seed and episode give the same actions).
-    ``dataset_dir``: the training dataset (None: the one ``config.json`` names); ``wrist_size``: (width, height)
+    ``dataset_dir``: the training dataset (None: the one ``config.json`` names); ``scene_seed``: the simulated
+    room (None: the training scenes' own, :func:`source_scene_seed`); ``wrist_size``: (width, height)
     of the wrist images (None: the dataset's source video size, :func:`source_video_size`).
     Timing from the checkpoint: ``policy_dt`` = ``down_sample_steps / fps`` of its training samples,
     ``action_horizon`` its ``Ta``, ``steps_per_inference`` its ``n_action_steps``.
@@ -193,7 +218,8 @@ class LearnedRunner(PolicyRunner):
 
     def __init__(self, checkpoint_dir: str | Path, device: str | torch.device = "cpu",
                  num_inference_steps: int | None = None, seed: int = 0, *,
-                 dataset_dir: str | Path | None = None, wrist_size: tuple[int, int] | None = None) -> None:
+                 dataset_dir: str | Path | None = None, wrist_size: tuple[int, int] | None = None,
+                 scene_seed: int | None = None) -> None:
         root = Path(checkpoint_dir)
         doc = read_checkpoint_config(root)
         data: dict[str, Any] = doc.get("data") or {}
@@ -254,6 +280,7 @@ class LearnedRunner(PolicyRunner):
         self.fps = float(fps)
         self.down_sample_steps = int(data.get("down_sample_steps", 1))
         self.policy_dt = self.down_sample_steps / self.fps  # s between action (and observation) steps
+        self.scene_seed = int(scene_seed) if scene_seed is not None else source_scene_seed(ds_dir, info)
         self.wrist_size = ((int(wrist_size[0]), int(wrist_size[1])) if wrist_size is not None
                            else source_video_size(ds_dir, info))
 
