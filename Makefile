@@ -11,7 +11,7 @@ export MUJOCO_GL ?= osmesa
 export UMI_DATA ?= $(CURDIR)/umi_data
 export DAGSTER_HOME ?= $(UMI_DATA)/dagster_home
 
-.PHONY: setup system-packages demo test lint clean-data
+.PHONY: setup system-packages demo policy test lint clean-data
 
 setup: system-packages $(STAMP)
 
@@ -41,6 +41,32 @@ demo: setup
 	$(BIN)/umi calibrate-latency --robot ur5e
 	$(BIN)/umi calibrate-latency --robot franka
 	$(BIN)/umi evaluate --checkpoint demo_cup --task cup_arrangement --robot ur5e --robot franka --episodes 3
+
+# The CPU recipe (README "A policy that does the task"): virtual cup demonstrations -> pipeline -> dataset ->
+# training -> closed-loop deployment on both arms from held-out seeds. Each stage is skipped when its output
+# exists; training resumes from its last checkpoint. Everything lands in $(UMI_DATA).
+RECIPE_SCENE ?= cup_recipe
+RECIPE_DEMOS ?= 64
+RECIPE_STEPS ?= 6000
+RECIPE_EVAL_SEED ?= 1000
+RECIPE_EPISODES ?= 20
+RECIPE_DATASET := $(UMI_DATA)/artifacts/training_dataset/$(RECIPE_SCENE)
+RECIPE_CKPT := $(UMI_DATA)/checkpoints/$(RECIPE_SCENE)
+
+policy: setup
+	@test -f $(UMI_DATA)/sessions/$(RECIPE_SCENE)/COPY_COMPLETE || \
+	  $(BIN)/umi synth --task cup_arrangement --scene $(RECIPE_SCENE) --demos $(RECIPE_DEMOS) --seed 7 \
+	    --width 320 --height 240 --no-contact-sheet
+	@test -f $(UMI_DATA)/artifacts/filtered_episodes/$(RECIPE_SCENE)/episodes.parquet || $(BIN)/umi run $(RECIPE_SCENE)
+	@test -f $(RECIPE_DATASET)/dataset_info.json || \
+	  $(BIN)/umi dataset --scene $(RECIPE_SCENE) --name $(RECIPE_SCENE) --image-size 96
+	OMP_NUM_THREADS=2 $(BIN)/umi train --dataset $(RECIPE_DATASET) --out $(RECIPE_CKPT) --preset cpu \
+	  --max-steps $(RECIPE_STEPS) --batch-size 64 --lr 5e-4 --warmup-steps 300 --val-every 1000 \
+	  --checkpoint-every 250 --val-fraction 0.1
+	@for r in ur5e franka; do test -f $(UMI_DATA)/calibration/latency_$$r.json || $(BIN)/umi calibrate-latency --robot $$r; done
+	@for r in ur5e franka; do \
+	  OMP_NUM_THREADS=1 $(BIN)/umi deploy --policy $(RECIPE_CKPT) --robot $$r --task cup_arrangement \
+	    --episodes $(RECIPE_EPISODES) --seed $(RECIPE_EVAL_SEED) --out $(RECIPE_CKPT)/eval_$$r || exit 1; done
 
 test: setup lint
 	$(BIN)/python -m pytest -q

@@ -232,3 +232,29 @@ def test_missing_source_size_says_so(checkpoint: Path, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="source video size is not recorded"):
         LearnedRunner(checkpoint, dataset_dir=moved)
     assert LearnedRunner(checkpoint, dataset_dir=moved, wrist_size=(320, 240)).wrist_size == (320, 240)
+
+
+def test_the_room_is_the_one_the_demonstrations_were_recorded_in(tmp_path: Path) -> None:
+    from deploy.evaluation import ScriptedRunner, world_seed
+    from deploy.learned import source_scene_seed
+
+    root = tmp_path / "data"
+    ds = root / "artifacts" / "training_dataset" / "d"
+    ds.mkdir(parents=True)
+    (ds / "dataset_info.json").write_text("{}")
+    pq.write_table(pa.table({"scene": ["a", "a", "b"]}), ds / "episodes.parquet")
+    assert source_scene_seed(ds) is None  # no virtual session: nothing says which room
+    for scene, seed in (("a", 7), ("b", 7)):
+        gt = root / "sessions" / scene / "ground_truth"
+        gt.mkdir(parents=True)
+        (gt / "session.json").write_text(f'{{"seed": {seed}}}')
+    assert source_scene_seed(ds) == 7
+    (root / "sessions" / "b" / "ground_truth" / "session.json").write_text('{"seed": 8}')
+    with pytest.raises(ValueError, match="several rooms"):
+        source_scene_seed(ds)
+
+    runner = ScriptedRunner()
+    assert world_seed(RolloutConfig(seed=3), runner) == 3  # no room of its own: the run's seed
+    runner.scene_seed = 7
+    assert world_seed(RolloutConfig(seed=3), runner) == 7  # held-out initial states, the taught room
+    assert world_seed(RolloutConfig(seed=3, scene_seed=9), runner) == 9

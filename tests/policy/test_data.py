@@ -337,3 +337,19 @@ def test_dataset_stats_for_normalizer(bimanual: tuple[Path, dict[str, np.ndarray
         assert float(y.min()) <= -1 + 1e-5  # fitted over exactly these samples
         torch.testing.assert_close(out[key][..., rot], batch[key][..., rot])
     assert torch.equal(images_to_float(torch.full((2,), 255, dtype=torch.uint8)), torch.ones(2))
+
+
+def test_image_cache_gives_the_decoded_frames(single: tuple[Path, dict[str, np.ndarray]]) -> None:
+    root, _ = single
+    plain = PolicyDataset(root, episodes=[2, 0])
+    cached = PolicyDataset(root, episodes=[2, 0], cache_bytes=1 << 30)
+    too_small = PolicyDataset(root, episodes=[2, 0], cache_bytes=cached.cached_bytes_needed() - 1)
+    for i in (0, 3, len(plain) - 1):
+        np.testing.assert_array_equal(cached.images(i), plain.images(i))
+        np.testing.assert_array_equal(too_small.images(i), plain.images(i))
+    assert cached._cache is not None and too_small._cache is None  # over budget: decoded per sample
+    H, W = plain.image_hw
+    assert cached.cached_bytes_needed() == (EPISODES[2] + EPISODES[0]) * H * W * 3
+    clone = pickle.loads(pickle.dumps(cached))
+    assert clone._cache is None  # rebuilt in the process that reads it
+    np.testing.assert_array_equal(clone.images(1), plain.images(1))

@@ -260,3 +260,37 @@ def test_load_errors(tmp_path: Path) -> None:
     (tmp_path / CONFIG_FILE).write_text(json.dumps({"format": "other"}))
     with pytest.raises(ValueError, match="format 'other'"):
         load_policy(tmp_path)
+
+
+def test_noise_samples_share_one_observation_encoding() -> None:
+    policy = make_policy(1, noise_samples=3).train()
+    batch = make_batch(policy, b=2)
+    calls: list[int] = []
+    enc = policy.encode_obs
+
+    def counting(*args: object, **kwargs: object) -> torch.Tensor:
+        out = enc(*args, **kwargs)  # type: ignore[arg-type]
+        calls.append(out.shape[0])
+        return out
+
+    policy.encode_obs = counting  # type: ignore[method-assign]
+    shapes: list[tuple[int, ...]] = []
+    hook = policy.unet.register_forward_hook(lambda m, args, out: shapes.append(tuple(out.shape)))
+    loss = policy.compute_loss(batch, torch.Generator().manual_seed(0))
+    hook.remove()
+    assert calls == [2]  # the observation is encoded once per sample
+    assert shapes[0][0] == 6  # and denoised three times, each with its own timestep and noise
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="noise_samples must be an int >= 1"):
+        make_policy(1, noise_samples=0)
+
+
+def test_cpu_preset_is_small_and_keeps_where_things_are() -> None:
+    lay = layout(1)
+    cfg = policy_config("cpu", lay.action_dim, lay.obs_dim, image_size=96)
+    assert cfg.encoder_pool == "spatial_softmax" and cfg.encoder_width == 16
+    policy = DiffusionPolicy(cfg, make_normalizer(1))
+    n = sum(p.numel() for p in policy.parameters())
+    assert 1e6 < n < 4e6, n
+    batch = make_batch(policy, b=2)
+    assert torch.isfinite(policy.compute_loss(batch, torch.Generator().manual_seed(0)))

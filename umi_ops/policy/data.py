@@ -103,10 +103,12 @@ class PolicyDataset(Dataset[dict[str, torch.Tensor]]):
 
     ``episodes``: the episode indices (order of ``meta/episode_ends``) to sample from, e.g. one side
     of :func:`split_episodes`; None: all. ``layout`` says where each feature sits in ``lowdim`` and
-    ``action``."""
+    ``action``. ``cache_bytes``: when the decoded frames of the selected episodes fit in this many bytes,
+    they are decoded once (on first use, in each process) and kept in memory instead of being decoded
+    again for every sample; 0 never caches."""
 
     def __init__(self, root: Path | str, config: PolicyDataConfig | None = None,
-                 episodes: Sequence[int] | None = None) -> None:
+                 episodes: Sequence[int] | None = None, cache_bytes: int = 0) -> None:
         self.config = config or PolicyDataConfig()
         self.zarr_path = _zarr_path(Path(root))
         rb = read_replay_buffer(self.zarr_path)
@@ -149,6 +151,9 @@ class PolicyDataset(Dataset[dict[str, torch.Tensor]]):
         self.layout: LowdimLayout = layout(R, self.config.action_repr, self.config.include_wrt_start)
         self._images: dict[str, Any] | None = None
         self._images_pid: int | None = None
+        self.cache_bytes = int(cache_bytes)
+        self._cache: dict[str, NDArray[np.uint8]] | None = None  # camera key -> (n_cached, H, W, 3)
+        self._cache_row: NDArray[np.int64] | None = None  # replay-buffer step -> cache row (-1: not cached)
 
     def _fps(self, root: Path) -> float | None:
         fps = self.attrs.get("umi_ops", {}).get("fps")
@@ -221,9 +226,39 @@ class PolicyDataset(Dataset[dict[str, torch.Tensor]]):
             self._images_pid = os.getpid()
         return self._images
 
+    def _episode_ranges(self) -> list[tuple[int, int]]:
+        return [(0 if e == 0 else int(self.episode_ends[e - 1]), int(self.episode_ends[e])) for e in self.episodes]
+
+    def cached_bytes_needed(self) -> int:
+        """Bytes the decoded frames of the selected episodes take (what ``cache_bytes`` is compared with)."""
+        H, W = self.image_hw
+        n = sum(b - a for a, b in self._episode_ranges())
+        return n * H * W * 3 * len(self.camera_keys)
+
+    def _image_cache(self) -> tuple[dict[str, NDArray[np.uint8]], NDArray[np.int64]] | None:
+        if self.cache_bytes <= 0 or self.cached_bytes_needed() > self.cache_bytes:
+            return None
+        if self._cache is None or self._cache_row is None or self._images_pid != os.getpid():
+            arrays = self._image_arrays()
+            ranges = self._episode_ranges()
+            row = np.full(int(self.episode_ends[-1]) if len(self.episode_ends) else 0, -1, dtype=np.int64)
+            k = 0
+            for a, b in ranges:
+                row[a:b] = np.arange(k, k + b - a)
+                k += b - a
+            self._cache = {key: np.concatenate([np.asarray(arrays[key][a:b]) for a, b in ranges])
+                           if ranges else np.zeros((0, *self.image_hw, 3), np.uint8) for key in self.camera_keys}
+            self._cache_row = row
+        return self._cache, self._cache_row
+
     def images(self, idx: int) -> NDArray[np.uint8]:
-        """Images of sample ``idx``: (n_cams, To, 3, H, W) uint8; decodes only the frames it needs."""
+        """Images of sample ``idx``: (n_cams, To, 3, H, W) uint8; decodes only the frames it needs (or reads
+        them from the in-memory cache, see ``cache_bytes``)."""
         obs_i, _ = self.step_indices(idx)
+        cached = self._image_cache()
+        if cached is not None:
+            cache, row = cached
+            return np.stack([cache[key][row[obs_i]].transpose(0, 3, 1, 2) for key in self.camera_keys])
         arrays = self._image_arrays()
         H, W = self.image_hw
         out = np.empty((len(self.camera_keys), len(obs_i), 3, H, W), dtype=np.uint8)
@@ -246,6 +281,8 @@ class PolicyDataset(Dataset[dict[str, torch.Tensor]]):
         state = self.__dict__.copy()
         state["_images"] = None  # zarr handles are reopened in each process
         state["_images_pid"] = None
+        state["_cache"] = None  # and the cache is decoded again there
+        state["_cache_row"] = None
         return state
 
     def iter_lowdim(self, batch_size: int = 4096) -> Iterator[dict[str, NDArray[np.float32]]]:

@@ -93,6 +93,7 @@ class TrainConfig:
     log_every: int = 10
     seed: int = 42
     num_workers: int = 0
+    image_cache_gib: float = 2.0  # decoded images kept in memory when the split fits (0: decode every sample)
     mixed_precision: bool = True  # bf16 autocast, CUDA only
     device: str | None = None  # None: cuda (cuda:LOCAL_RANK under torchrun) when available, else cpu
     action_repr: str = "relative"
@@ -117,6 +118,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {v!r}")
+        if not self.image_cache_gib >= 0:
+            raise ValueError(f"image_cache_gib must be >= 0, got {self.image_cache_gib}")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -420,8 +423,9 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
     device = _device(cfg, d)
     data_cfg, probe = _data_config(cfg, dataset_dir)
     train_eps, val_eps = split_episodes(probe.n_episodes, cfg.val_fraction, cfg.seed)
-    train_ds = PolicyDataset(dataset_dir, data_cfg, train_eps)
-    val_ds = PolicyDataset(dataset_dir, data_cfg, val_eps) if val_eps else None
+    cache = int(cfg.image_cache_gib * 2**30)
+    train_ds = PolicyDataset(dataset_dir, data_cfg, train_eps, cache_bytes=cache)
+    val_ds = PolicyDataset(dataset_dir, data_cfg, val_eps, cache_bytes=cache) if val_eps else None
     if len(train_ds) == 0:
         raise ValueError(f"{dataset_dir}: no training samples in episodes {train_eps}")
     h, w = train_ds.image_hw
