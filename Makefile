@@ -61,8 +61,8 @@ policy: setup
 	@test -f $(RECIPE_DATASET)/dataset_info.json || \
 	  $(BIN)/umi dataset --scene $(RECIPE_SCENE) --name $(RECIPE_SCENE) --image-size 96
 	OMP_NUM_THREADS=2 $(BIN)/umi train --dataset $(RECIPE_DATASET) --out $(RECIPE_CKPT) --preset cpu \
-	  --max-steps $(RECIPE_STEPS) --batch-size 64 --lr 5e-4 --warmup-steps 300 --val-every 1000 \
-	  --checkpoint-every 250 --val-fraction 0.1
+	  --max-steps $(RECIPE_STEPS) --batch-size 64 --lr 5e-4 --warmup-steps 300 --val-every 2000 \
+	  --checkpoint-every 250 --val-fraction 0.1 --snapshot-every 2000
 	@for r in ur5e franka; do test -f $(UMI_DATA)/calibration/latency_$$r.json || $(BIN)/umi calibrate-latency --robot $$r; done
 	@for r in ur5e franka; do \
 	  OMP_NUM_THREADS=1 $(BIN)/umi deploy --policy $(RECIPE_CKPT) --robot $$r --task cup_arrangement \

@@ -33,6 +33,8 @@ def train_command(
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the model, the split, the batches and the noise.")] = 42,
     num_workers: Annotated[int, typer.Option(help="DataLoader worker processes.")] = 0,
+    snapshot_every: Annotated[int, typer.Option(help="Also keep the checkpoint of every N-th step in "
+                                                "OUT/snapshots/step_<N>/ (0: none; for learning curves).")] = 0,
     device: Annotated[str | None, typer.Option(help="cpu, cuda or cuda:N (default: cuda when available).")] = None,
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
@@ -49,7 +51,7 @@ def train_command(
             preset=preset, action_repr=action_repr, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps,
             val_every=val_every, checkpoint_every=checkpoint_every, val_fraction=val_fraction,
             action_horizon=action_horizon, n_action_steps=n_action_steps, obs_horizon=obs_horizon, seed=seed,
-            num_workers=num_workers, device=device, policy_overrides=overrides,
+            num_workers=num_workers, device=device, policy_overrides=overrides, snapshot_every=snapshot_every,
             max_steps=max_steps if max_steps is not None else TrainConfig.max_steps,
         )
         res = train(dataset, out, cfg, progress=progress)

@@ -93,6 +93,8 @@ class TrainConfig:
     log_every: int = 10
     seed: int = 42
     num_workers: int = 0
+    train_episodes_limit: int | None = None  # train on the first N episodes of the split only (learning curves)
+    snapshot_every: int = 0  # also keep the checkpoint of every N-th step in snapshots/step_<N>/ (0: none)
     image_cache_gib: float = 2.0  # decoded images kept in memory when the split fits (0: decode every sample)
     mixed_precision: bool = True  # bf16 autocast, CUDA only
     device: str | None = None  # None: cuda (cuda:LOCAL_RANK under torchrun) when available, else cpu
@@ -114,10 +116,12 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
-        for name in ("warmup_steps", "num_workers"):
+        for name in ("warmup_steps", "num_workers", "snapshot_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {v!r}")
+        if self.train_episodes_limit is not None and self.train_episodes_limit < 1:
+            raise ValueError(f"train_episodes_limit must be >= 1 or None, got {self.train_episodes_limit}")
         if not self.image_cache_gib >= 0:
             raise ValueError(f"image_cache_gib must be >= 0, got {self.image_cache_gib}")
         if self.lr <= 0:
@@ -423,6 +427,8 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
     device = _device(cfg, d)
     data_cfg, probe = _data_config(cfg, dataset_dir)
     train_eps, val_eps = split_episodes(probe.n_episodes, cfg.val_fraction, cfg.seed)
+    if cfg.train_episodes_limit is not None:
+        train_eps = train_eps[:cfg.train_episodes_limit]
     cache = int(cfg.image_cache_gib * 2**30)
     train_ds = PolicyDataset(dataset_dir, data_cfg, train_eps, cache_bytes=cache)
     val_ds = PolicyDataset(dataset_dir, data_cfg, val_eps, cache_bytes=cache) if val_eps else None
@@ -522,9 +528,10 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
         }
         save_tensors(out / STATE_FILE, tensors, {"format": _STATE_FORMAT, "state": json.dumps(meta)})
         final = ema.model if ema is not None else model
-        save_checkpoint(out, final, normalizer, policy_cfg, step=at,
-                        extra={"data": data_doc, "train": cfg.to_dict(),
-                               "val": val_history[-1] if val_history else None})
+        extra = {"data": data_doc, "train": cfg.to_dict(), "val": val_history[-1] if val_history else None}
+        save_checkpoint(out, final, normalizer, policy_cfg, step=at, extra=extra)
+        if cfg.snapshot_every and at % cfg.snapshot_every == 0:
+            save_checkpoint(out / "snapshots" / f"step_{at:06d}", final, normalizer, policy_cfg, step=at, extra=extra)
 
     mean_action: Tensor | None = None
 
@@ -580,7 +587,8 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
                         bar.write(f"step {step}: val loss {v['val_loss']:.4f}, action error {v['pos_mm']:.1f} mm, "
                                   f"{v['rot_deg']:.2f} deg, width {v['width_mm']:.1f} mm (mean-action reference "
                                   f"{v['pos_mm_spread']:.1f} mm, {v['rot_deg_spread']:.2f} deg)")
-                if step % cfg.checkpoint_every == 0 or step == cfg.max_steps:
+                if (step % cfg.checkpoint_every == 0 or step == cfg.max_steps
+                        or (cfg.snapshot_every and step % cfg.snapshot_every == 0)):
                     save(step)
                 if on_step is not None:
                     on_step(step, lv)
