@@ -47,7 +47,7 @@ demo: setup
 # exists; training resumes from its last checkpoint. Everything lands in $(UMI_DATA).
 RECIPE_SCENE ?= cup_recipe
 RECIPE_DEMOS ?= 64
-RECIPE_STEPS ?= 6000
+RECIPE_STEPS ?= 4000
 RECIPE_EVAL_SEED ?= 1000
 RECIPE_EPISODES ?= 20
 RECIPE_DATASET := $(UMI_DATA)/artifacts/training_dataset/$(RECIPE_SCENE)
@@ -59,10 +59,10 @@ policy: setup
 	    --width 320 --height 240 --no-contact-sheet
 	@test -f $(UMI_DATA)/artifacts/filtered_episodes/$(RECIPE_SCENE)/episodes.parquet || $(BIN)/umi run $(RECIPE_SCENE)
 	@test -f $(RECIPE_DATASET)/dataset_info.json || \
-	  $(BIN)/umi dataset --scene $(RECIPE_SCENE) --name $(RECIPE_SCENE) --image-size 96
+	  $(BIN)/umi dataset --scene $(RECIPE_SCENE) --name $(RECIPE_SCENE) --image-size 128
 	OMP_NUM_THREADS=2 $(BIN)/umi train --dataset $(RECIPE_DATASET) --out $(RECIPE_CKPT) --preset cpu \
-	  --max-steps $(RECIPE_STEPS) --batch-size 64 --lr 5e-4 --warmup-steps 300 --val-every 2000 \
-	  --checkpoint-every 250 --val-fraction 0.1 --snapshot-every 2000
+	  --max-steps $(RECIPE_STEPS) --batch-size 32 --lr 3e-4 --warmup-steps 200 --val-every 1000 \
+	  --checkpoint-every 100 --val-fraction 0.1 --snapshot-every 1000
 	@for r in ur5e franka; do test -f $(UMI_DATA)/calibration/latency_$$r.json || $(BIN)/umi calibrate-latency --robot $$r; done
 	@for r in ur5e franka; do \
 	  OMP_NUM_THREADS=1 $(BIN)/umi deploy --policy $(RECIPE_CKPT) --robot $$r --task cup_arrangement \

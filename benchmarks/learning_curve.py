@@ -9,7 +9,7 @@ from ``--seed`` (a seed range the demonstrations never used). Everything is resu
 is reused, a training cut short resumes, an evaluated snapshot is not evaluated again.
 
     .venv/bin/python benchmarks/learning_curve.py --dataset $UMI_DATA/artifacts/training_dataset/cup_recipe \\
-        --demos 16 32 0 --steps 6000 --snapshot-every 2000 --episodes 10 \
+        --demos 16 32 0 --steps 4000 --snapshot-every 1000 --episodes 10 \
         --recipe-checkpoint $UMI_DATA/checkpoints/cup_recipe
 
 ``--demos 0`` means every training episode. Writes ``OUT/learning_curve.parquet`` (one row per demos,
@@ -38,8 +38,8 @@ OUT = Path(__file__).parent / "out" / "learning_curve"
 
 def recipe_config(steps: int, snapshot_every: int, demos: int, seed: int) -> TrainConfig:
     """The training settings of ``make policy`` (the Makefile's ``umi train`` line)."""
-    return TrainConfig(preset="cpu", max_steps=steps, batch_size=64, lr=5e-4, warmup_steps=300, val_every=snapshot_every,
-                       checkpoint_every=250, val_fraction=0.1, snapshot_every=snapshot_every, seed=seed,
+    return TrainConfig(preset="cpu", max_steps=steps, batch_size=32, lr=3e-4, warmup_steps=200, val_every=snapshot_every,
+                       checkpoint_every=100, val_fraction=0.1, snapshot_every=snapshot_every, seed=seed,
                        train_episodes_limit=demos or None)
 
 
@@ -55,8 +55,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("--demos", type=int, nargs="+", default=[16, 32, 0])
-    ap.add_argument("--steps", type=int, default=6000)
-    ap.add_argument("--snapshot-every", type=int, default=2000)
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--snapshot-every", type=int, default=1000)
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=1000, help="first seed of the held-out deployments")
     ap.add_argument("--robots", nargs="+", default=["ur5e", "franka"])
@@ -82,7 +82,7 @@ def main() -> None:
                 ev = evaluate(snap, robot, args.episodes, args.seed, root)
                 v = val.get(step, {})
                 rows.append({"demos": demos, "train_episodes": res.n_train_episodes, "step": step,
-                             "samples_seen": step * 64, "robot": robot, **ev,
+                             "samples_seen": step * 32, "robot": robot, **ev,
                              "val_pos_mm": v.get("pos_mm"), "val_rot_deg": v.get("rot_deg"),
                              "spread_pos_mm": v.get("pos_mm_spread"), "spread_rot_deg": v.get("rot_deg_spread")})
                 write_table_atomic(pa.Table.from_pylist(rows), table)

@@ -61,7 +61,7 @@ def main() -> None:
     root = Path(os.environ.get("UMI_DATA", "umi_data"))
     starts = demo_starts(args.dataset, root, args.demos)
     ckpt = args.out / f"demos_{args.demos}"
-    cfg = TrainConfig(preset="cpu", max_steps=args.steps, batch_size=64, lr=5e-4, warmup_steps=min(300, args.steps // 5),
+    cfg = TrainConfig(preset="cpu", max_steps=args.steps, batch_size=32, lr=3e-4, warmup_steps=min(200, args.steps // 5),
                       val_fraction=0.0, val_every=args.steps, checkpoint_every=250, train_episodes_limit=args.demos)
     res = train(args.dataset, ckpt, cfg)
     print(f"trained {res.step} steps on {res.n_train_episodes} episodes ({res.n_train_samples} samples), "

@@ -15,7 +15,7 @@ __all__ = ["train_command"]
 def train_command(
     dataset: Annotated[Path, typer.Option("--dataset", help="Training dataset folder (with replay_buffer.zarr).")],
     out: Annotated[Path, typer.Option("--out", help="Checkpoint folder; an existing run there is resumed.")],
-    preset: Annotated[str, typer.Option(help="Model size: cpu (2-core CPU recipe, 96x96 images), small, or paper (ResNet-18, U-Net 256/512/1024).")] = "small",
+    preset: Annotated[str, typer.Option(help="Model size: cpu (2-core CPU recipe, 128x128 images), small, or paper (ResNet-18, U-Net 256/512/1024).")] = "small",
     max_steps: Annotated[int | None, typer.Option(help="Optimizer steps (default 2000).")] = None,
     action_repr: Annotated[str, typer.Option(help="Action representation: relative, delta or absolute.")] = "relative",
     batch_size: Annotated[int, typer.Option(help="Samples per step and process.")] = 64,

@@ -148,7 +148,7 @@ class _Preset:
 #: ``small``: ResNet-18 layout at width 32 (256-d features), U-Net 64/128/256, step embedding 64.
 #: ``cpu``: what trains on a 2-core CPU within a session (``make policy``): ResNet-18 layout at width 16
 #: with Diffusion Policy's spatial-softmax pooling (32 keypoints: where things are in the image survives the
-#: pooling), U-Net 32/64/128, step embedding 32; meant for 96x96 images.
+#: pooling), U-Net 32/64/128, step embedding 32; for 96-128 px images.
 PRESETS: dict[str, _Preset] = {
     "paper": _Preset(64, "avg", 64, (256, 512, 1024), 128),
     "small": _Preset(32, "avg", 32, (64, 128, 256), 64),
