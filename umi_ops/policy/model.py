@@ -148,11 +148,14 @@ class _Preset:
 #: ``small``: ResNet-18 layout at width 32 (256-d features), U-Net 64/128/256, step embedding 64.
 #: ``cpu``: what trains on a 2-core CPU within a session (``make policy``): ResNet-18 layout at width 16
 #: with Diffusion Policy's spatial-softmax pooling (32 keypoints: where things are in the image survives the
-#: pooling), U-Net 32/64/128, step embedding 32; for 96-128 px images.
+#: pooling), U-Net 32/64/128, step embedding 32; for 96-128 px images. It predicts the clean action
+#: (``prediction_type="sample"``) instead of the noise: within a CPU budget of a few thousand steps an
+#: epsilon-predicting model still samples noise (216 mm / 72 deg action error after 1000 steps, three
+#: times the demonstrations' spread), while a sample-predicting one degrades towards the conditional mean.
 PRESETS: dict[str, _Preset] = {
     "paper": _Preset(64, "avg", 64, (256, 512, 1024), 128),
     "small": _Preset(32, "avg", 32, (64, 128, 256), 64),
-    "cpu": _Preset(16, "spatial_softmax", 32, (32, 64, 128), 32),
+    "cpu": _Preset(16, "spatial_softmax", 32, (32, 64, 128), 32, {"prediction_type": "sample"}),
 }
 
 
