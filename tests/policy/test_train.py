@@ -224,3 +224,21 @@ def test_umi_train_command(single: Path, tmp_path: Path) -> None:
     assert (tmp_path / "run" / "loss_curve.png").stat().st_size > 5_000
     bad = CliRunner().invoke(app, [*args[:5], "--preset", "huge"])
     assert bad.exit_code == 2 and "preset must be one of" in bad.output
+
+
+def test_snapshots_and_train_episode_limit(single: Path, tmp_path: Path) -> None:
+    cfg = tiny_config(max_steps=4, snapshot_every=2, checkpoint_every=4, val_every=4, val_fraction=0.0,
+                      train_episodes_limit=2)
+    res = train(single, tmp_path / "run", cfg, progress=False)
+    assert res.n_train_episodes == 2 and res.n_val_episodes == 0  # the first two of the three episodes
+    snaps = sorted(p.name for p in (tmp_path / "run" / "snapshots").iterdir())
+    assert snaps == ["step_000002", "step_000004"]
+    for name, step in (("step_000002", 2), ("step_000004", 4)):
+        doc = json.loads((tmp_path / "run" / "snapshots" / name / CONFIG_FILE).read_text())
+        assert doc["step"] == step and doc["data"]["train_episodes"] == [0, 1]
+        load_policy(tmp_path / "run" / "snapshots" / name)  # each a loadable checkpoint
+    final = load_file(str(tmp_path / "run" / MODEL_FILE))
+    last = load_file(str(tmp_path / "run" / "snapshots" / "step_000004" / MODEL_FILE))
+    assert all(torch.equal(final[k], last[k]) for k in final)
+    with pytest.raises(ValueError, match="train_episodes_limit"):
+        tiny_config(train_episodes_limit=0)
