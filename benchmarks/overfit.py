@@ -4,8 +4,8 @@ If a policy cannot redo the demos it was trained on, from the very states they s
 will work: this separates a broken training/deployment chain from too little data. Takes the first
 ``--demos`` episodes of a training dataset built from a virtual scene, trains the recipe's policy on them
 alone (no validation split), then runs one episode per demo on each robot with the cup and saucer where
-that demo found them (from the scene's ground truth at the episode's first step) and the arm at the task's
-start pose, through the latency-matched controller. Resumable (the training resumes; results are rewritten).
+that demo found them (from the scene's ground truth at the episode's first step) and the arm where the demo
+started (its first TCP pose), through the latency-matched controller. Resumable (the training resumes; results are rewritten).
 
     .venv/bin/python benchmarks/overfit.py --dataset $UMI_DATA/artifacts/training_dataset/cup_recipe \\
         --demos 4 --steps 1500
@@ -20,22 +20,21 @@ import os
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
 from deploy.evaluation import EpisodeStart, RolloutConfig, latency_for, run_episode
 from deploy.learned import LearnedRunner
-from deploy.replay import initial_objects, load_filtered_episodes, session_task
+from deploy.replay import demo_episode, initial_objects, load_filtered_episodes, session_task
 from umi_ops.artifacts import write_table_atomic
 from umi_ops.policy.train import TrainConfig, train
 
 OUT = Path(__file__).parent / "out" / "overfit"
 
 
-def demo_starts(dataset: Path, root: Path, n: int) -> list[tuple[str, dict[str, np.ndarray]]]:
-    """(episode id, objects at its first step) of the dataset's first ``n`` episodes."""
+def demo_starts(dataset: Path, root: Path, n: int) -> list[tuple[str, EpisodeStart]]:
+    """(episode id, its start: objects and TCP pose at its first step) of the dataset's first ``n`` episodes."""
     eps = pq.read_table(dataset / "episodes.parquet").to_pylist()[:n]
     out = []
     for e in eps:
@@ -45,7 +44,8 @@ def demo_starts(dataset: Path, root: Path, n: int) -> list[tuple[str, dict[str, 
         task = session_task(root / "sessions" / scene)
         objs = initial_objects(root / "sessions" / scene, str(first[0]["video_id"]), int(first[0]["frame_idx"]),
                                task.sim_task.object_names)
-        out.append((str(e["episode_id"]), objs))
+        demo = demo_episode(steps, str(e["episode_id"]))
+        out.append((str(e["episode_id"]), EpisodeStart(objects=objs, start_poses=(demo.T_world_tcp[0, 0],))))
     return out
 
 
@@ -71,8 +71,8 @@ def main() -> None:
     for robot in args.robots:
         rc = RolloutConfig(task="cup_arrangement", robot=robot, policy=str(ckpt))
         cal = latency_for(robot, root)
-        for k, (eid, objs) in enumerate(starts):
-            r = run_episode(rc, k, [cal], runner, start=EpisodeStart(objects=objs))
+        for k, (eid, start) in enumerate(starts):
+            r = run_episode(rc, k, [cal], runner, start=start)
             rows.append({"robot": robot, "episode_id": eid, "success": bool(r.row["success"]),
                          "detail": r.row["detail"], "stop_reason": r.row["stop_reason"]})
             print(f"{robot:6s} {eid}: {'ok  ' if r.row['success'] else 'FAIL'} {r.row['detail']}", flush=True)

@@ -78,14 +78,17 @@ class SafetyConfig:
 class ControllerConfig:
     """policy_dt: seconds between action steps at speed 1 (the policy's rate); speed: execution speed factor
     (0.5 runs a chunk in twice the time, as UMI runs quasi-static tasks); obs_horizon / obs_dt: number and
-    spacing (s) of observation steps."""
+    spacing (s, at speed 1) of observation steps. Observations are ``obs_dt / speed`` apart on the clock, as
+    actions are ``policy_dt / speed``: at any speed the observation history spans the same stretch of the
+    motion as it did in the demonstrations (at 0.5x, steps 0.1 s apart would show half the motion between
+    them, a velocity the policy never saw)."""
 
     policy_dt: float = 0.1
     speed: float = 1.0
     obs_horizon: int = 2
     obs_dt: float = 0.1
     latency_matching: bool = True
-    frame_window: int = 64  # newest frames read per camera per cycle: must span (obs_horizon - 1) * obs_dt
+    frame_window: int = 64  # newest frames read per camera per cycle: must span (obs_horizon - 1) * obs_dt / speed
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:
@@ -257,7 +260,8 @@ class LatencyMatchedController:
                 raise SafetyStop(self.stop_reason)
             latest.append(f)  # type: ignore[arg-type]
         states: list[list[ArmState]] = []
-        span = (cfg.obs_horizon - 1) * cfg.obs_dt
+        obs_dt = cfg.obs_dt / cfg.speed  # clock seconds between observation steps
+        span = (cfg.obs_horizon - 1) * obs_dt
         for i, arm in enumerate(self.arms):
             s = arm.read_state()
             if now - s.t_receive > cfg.safety.stale_state_s:
@@ -269,7 +273,7 @@ class LatencyMatchedController:
         frames = [cam.recent_frames(cfg.frame_window) for cam in self.cameras]
         t_cap = [np.array([f.t_receive for f in fr]) - self._lat(i, "camera_s") for i, fr in enumerate(frames)]
         t_last = min(float(tc[-1]) for tc in t_cap)  # the newest time every camera has a frame of
-        t_ref = t_last - cfg.obs_dt * np.arange(cfg.obs_horizon)[::-1]  # (To,)
+        t_ref = t_last - obs_dt * np.arange(cfg.obs_horizon)[::-1]  # (To,)
         robots = []
         for i in range(len(self.arms)):
             idx = np.argmin(np.abs(t_cap[i][None, :] - t_ref[:, None]), axis=1)  # nearest frame: soft sync

@@ -49,6 +49,9 @@ def test_obs_capture_times_and_proprio_interpolated_exactly(fake_clock: FakeCloc
         assert r.gripper_width[k] == pytest.approx(arm.width(t), abs=1e-12)
     stale = arm.read_state()
     assert np.linalg.norm(stale.T_world_tcp[:3, 3] - r.T_world_tcp[-1, :3, 3]) > 0.005  # would be 120 ms off
+    # at half speed the steps are twice as far apart on the clock: the history spans the same motion
+    slow, _, _ = _one(fake_clock, ControllerConfig(obs_horizon=3, obs_dt=0.1, speed=0.5))
+    assert np.diff(slow.get_obs().robots[0].t_capture) == pytest.approx([0.2, 0.2], abs=1 / 120)
 
 
 def test_bimanual_soft_sync_picks_the_nearest_frame(fake_clock: FakeClock) -> None:
