@@ -54,6 +54,7 @@ def main() -> None:
     ap.add_argument("--dataset", type=Path, required=True)
     ap.add_argument("--demos", type=int, default=4)
     ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--robots", nargs="+", default=["ur5e", "franka"])
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
@@ -61,7 +62,7 @@ def main() -> None:
     root = Path(os.environ.get("UMI_DATA", "umi_data"))
     starts = demo_starts(args.dataset, root, args.demos)
     ckpt = args.out / f"demos_{args.demos}"
-    cfg = TrainConfig(preset="cpu", max_steps=args.steps, batch_size=32, lr=3e-4, warmup_steps=min(200, args.steps // 5),
+    cfg = TrainConfig(preset="cpu", max_steps=args.steps, batch_size=32, lr=args.lr, warmup_steps=min(200, args.steps // 5),
                       val_fraction=0.0, val_every=args.steps, checkpoint_every=250, train_episodes_limit=args.demos)
     res = train(args.dataset, ckpt, cfg)
     print(f"trained {res.step} steps on {res.n_train_episodes} episodes ({res.n_train_samples} samples), "
