@@ -37,7 +37,7 @@ def training_picture(path: Path, loss_history: Sequence[tuple[int, float]], val_
                 color="tab:orange", label="validation loss")
     ax.set_yscale("log")
     ax.set_xlabel("step")
-    ax.set_ylabel("noise-prediction MSE")
+    ax.set_ylabel("diffusion loss (MSE of the predicted noise or action)")
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
     colors = ("tab:green", "tab:red", "tab:purple")
