@@ -36,16 +36,13 @@ OUT = Path(__file__).parent / "out" / "overfit"
 def demo_starts(dataset: Path, root: Path, n: int) -> list[tuple[str, EpisodeStart]]:
     """(episode id, its start: objects and TCP pose at its first step) of the dataset's first ``n`` episodes."""
     eps = pq.read_table(dataset / "episodes.parquet").to_pylist()[:n]
+    steps_of = {scene: load_filtered_episodes(root, scene)[1] for scene in {str(e["scene"]) for e in eps}}
     out = []
     for e in eps:
-        scene = str(e["scene"])
-        _, steps = load_filtered_episodes(root, scene)
-        first = [s for s in steps.to_pylist() if s["episode_id"] == e["episode_id"] and s["step_idx"] == 0]
-        task = session_task(root / "sessions" / scene)
-        objs = initial_objects(root / "sessions" / scene, str(first[0]["video_id"]), int(first[0]["frame_idx"]),
-                               task.sim_task.object_names)
-        demo = demo_episode(steps, str(e["episode_id"]))
-        out.append((str(e["episode_id"]), EpisodeStart(objects=objs, start_poses=(demo.T_world_tcp[0, 0],))))
+        scene_dir = root / "sessions" / str(e["scene"])
+        demo = demo_episode(steps_of[str(e["scene"])], str(e["episode_id"]))
+        objs = initial_objects(scene_dir, demo.video_ids[0], demo.frame_idx[0], session_task(scene_dir).sim_task.object_names)
+        out.append((demo.episode_id, EpisodeStart(objects=objs, start_poses=(demo.T_world_tcp[0, 0],))))
     return out
 
 
