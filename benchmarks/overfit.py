@@ -16,6 +16,7 @@ Prints one line per episode and the success per robot; writes ``OUT/overfit.parq
 from __future__ import annotations
 
 import argparse
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -54,20 +55,27 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--robots", nargs="+", default=["ur5e", "franka"])
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--policy-override", action="append", default=[], metavar="FIELD=JSON",
+                    help='a PolicyConfig field over the cpu preset, e.g. crop_ratio=1.0 or unet_channels="[64,128,256]"')
+    ap.add_argument("--steps-per-inference", type=int, default=None, help="deployment (None: the checkpoint's)")
     args = ap.parse_args()
+    overrides = {k: json.loads(v) for k, v in (o.split("=", 1) for o in args.policy_override)}
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     root = Path(os.environ.get("UMI_DATA", "umi_data"))
     starts = demo_starts(args.dataset, root, args.demos)
     ckpt = args.out / f"demos_{args.demos}"
-    cfg = TrainConfig(preset="cpu", max_steps=args.steps, batch_size=32, lr=args.lr, warmup_steps=min(200, args.steps // 5),
-                      val_fraction=0.0, val_every=args.steps, checkpoint_every=250, train_episodes_limit=args.demos)
+    cfg = TrainConfig(preset="cpu", max_steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                      warmup_steps=min(200, args.steps // 5), val_fraction=0.0, val_every=args.steps,
+                      checkpoint_every=250, train_episodes_limit=args.demos, policy_overrides=overrides)
     res = train(args.dataset, ckpt, cfg)
     print(f"trained {res.step} steps on {res.n_train_episodes} episodes ({res.n_train_samples} samples), "
           f"final loss {res.final_loss:.4f}", flush=True)
     runner = LearnedRunner(ckpt)
     rows: list[dict[str, Any]] = []
     for robot in args.robots:
-        rc = RolloutConfig(task="cup_arrangement", robot=robot, policy=str(ckpt))
+        rc = RolloutConfig(task="cup_arrangement", robot=robot, policy=str(ckpt),
+                           steps_per_inference=args.steps_per_inference)
         cal = latency_for(robot, root)
         for k, (eid, start) in enumerate(starts):
             r = run_episode(rc, k, [cal], runner, start=start)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import tracemalloc
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +14,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
+import zarr
 from scipy.spatial.transform import Rotation
 
 from umi_ops.datasets import (
@@ -188,7 +190,7 @@ def test_single_gripper_exports(single: tuple[DatasetInfo, Tables]) -> None:
     assert info.n_episodes == 3 and info.n_frames == sum(eps.column("n_steps").to_pylist())
     assert info.fps == 10 and info.n_robots == 1 and info.image_size == (224, 224)
     assert info.features["camera0_rgb"] == {"dtype": "uint8", "shape": [224, 224, 3]}
-    assert set(info.paths) == {"root", "zarr", "lerobot", "stats", "episodes"}
+    assert set(info.paths) == {"root", "zarr", "zarr_zip", "lerobot", "stats", "episodes"}
     zgroup = json.loads((info.paths["zarr"] / ".zgroup").read_text())
     assert zgroup["zarr_format"] == 2
     zarray = json.loads((info.paths["zarr"] / "data" / "camera0_rgb" / ".zarray").read_text())
@@ -216,6 +218,31 @@ def test_single_gripper_exports(single: tuple[DatasetInfo, Tables]) -> None:
     assert saved["n_frames"] == info.n_frames and saved["paths"]["zarr"] == "replay_buffer.zarr"
 
 
+def test_zarr_zip_opens_as_umi_does(single: tuple[DatasetInfo, Tables]) -> None:
+    """UMI's UmiDataset opens ``zarr.ZipStore(dataset_path, mode="r")`` and copies the group out of it: the zip
+    holds the folder's files, uncompressed, keys at its root, and reads back the same arrays."""
+    info, _ = single
+    path = info.paths["zarr_zip"]
+    assert path.name == "replay_buffer.zarr.zip"
+    with zipfile.ZipFile(path) as zf:
+        names = zf.namelist()
+        assert {zi.compress_type for zi in zf.infolist()} == {zipfile.ZIP_STORED}
+    folder = info.paths["zarr"]
+    assert sorted(names) == sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
+    assert ".zgroup" in names and "meta/episode_ends/.zarray" in names
+    store = zarr.storage.ZipStore(path, mode="r")
+    try:
+        root = zarr.open_group(store=store, mode="r")
+        ref = read_replay_buffer(folder)
+        np.testing.assert_array_equal(root["meta"]["episode_ends"][:], ref["meta"]["episode_ends"])
+        for key, arr in ref["data"].items():
+            z = root["data"][key]
+            assert z.shape == arr.shape and z.dtype == arr.dtype
+            np.testing.assert_array_equal(z[:3], arr[:3])
+    finally:
+        store.close()
+
+
 def test_bimanual_exports(bimanual: tuple[DatasetInfo, Tables]) -> None:
     info, (eps, steps, videos) = bimanual
     assert info.n_robots == 2 and info.n_episodes == 2 and info.image_size == (64, 96)
@@ -234,7 +261,7 @@ def test_mirror_swap_lossless_zarr_only(single_tables: Tables, tmp_path: Path) -
     cfg = DatasetConfig(image_width=120, image_height=96, mirror_swap=True, export_lerobot=False,
                         zarr_image_codec="blosc", write_batch=7)
     info = build_dataset(eps.slice(1, 1), steps, videos, tmp_path / "ds", cfg)
-    assert set(info.paths) == {"root", "zarr", "stats", "episodes"}
+    assert set(info.paths) == {"root", "zarr", "zarr_zip", "stats", "episodes"}
     rb = read_replay_buffer(info.paths["zarr"])
     s = steps.filter(pc.equal(steps["episode_id"], eps["episode_id"][1])).sort_by("step_idx")
     frames = s["frame_idx"].to_pylist()

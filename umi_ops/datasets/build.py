@@ -11,6 +11,7 @@ Output (``out_dir``), built in a temporary folder beside it and renamed into pla
 end, so an interrupted build leaves the previous dataset as it was::
 
     replay_buffer.zarr/   UMI's replay buffer (:mod:`umi_ops.datasets.zarr_export`)
+    replay_buffer.zarr.zip  the same, zipped as UMI's UmiDataset opens it (``export_zarr_zip``)
     lerobot/              LeRobot v3.0 (:mod:`umi_ops.datasets.lerobot_export`)
     stats.json            per UMI stream (robot0_eef_pos, ..., camera0_rgb): min, max, mean, std, count
     episodes.parquet      episode_index -> episode_id, scene, n_steps, from_index, to_index
@@ -48,7 +49,7 @@ from umi_ops.datasets.frames import FramePool, VideoReadError
 from umi_ops.datasets.images import ImagePrep
 from umi_ops.datasets.lerobot_export import LeRobotWriter, VideoSettings
 from umi_ops.datasets.stats import ImageStats, RunningStats
-from umi_ops.datasets.zarr_export import ReplayBufferWriter, lowdim_keys
+from umi_ops.datasets.zarr_export import ReplayBufferWriter, lowdim_keys, zip_replay_buffer
 
 __all__ = ["build_dataset"]
 
@@ -293,6 +294,8 @@ def _write(plan: _Plan, root: Path, cfg: DatasetConfig, progress: Progress | Non
     paths: dict[str, Path] = {"root": root}
     if zw is not None:
         paths["zarr"] = zw.path
+        if cfg.export_zarr_zip:
+            paths["zarr_zip"] = zip_replay_buffer(zw.path, root / "replay_buffer.zarr.zip")
     if lw is not None:
         lw.close()
         paths["lerobot"] = lw.root

@@ -29,6 +29,7 @@ class DatasetConfig:
     mirror_swap: bool = False
     mirror_polygons: tuple[tuple[tuple[float, float], ...], tuple[tuple[float, float], ...]] | None = None
     export_zarr: bool = True
+    export_zarr_zip: bool = True  # also replay_buffer.zarr.zip, what UMI's UmiDataset opens (with export_zarr)
     export_lerobot: bool = True
     fps: int | None = None
     task: str = "demonstration"

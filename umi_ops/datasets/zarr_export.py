@@ -11,6 +11,10 @@ Layout (UMI's ``ReplayBuffer``; N frames over E episodes; i = robot / camera ind
       data/robot{i}_demo_end_pose   (N, 6) float64, same for the last step
       meta/episode_ends             (E,) int64, cumulative exclusive end index of each episode
 
+``replay_buffer.zarr.zip`` (:func:`zip_replay_buffer`) holds the same files, stored uncompressed with
+their keys at the zip's root: what UMI's training dataset (``UmiDataset``) opens, with
+``zarr.ZipStore(path, mode="r")``.
+
 Format 2 rather than 3: UMI (and diffusion_policy) read replay buffers with zarr 2.x, which
 cannot open format 3. Images are JPEG by default under the codec id ``imagecodecs_jpeg``
 with a ``level`` (quality) setting, so that a reader with ``imagecodecs``' numcodecs codecs
@@ -21,6 +25,8 @@ needs nothing beyond numcodecs.
 
 from __future__ import annotations
 
+import os
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +39,7 @@ from numcodecs.compat import ensure_contiguous_ndarray, ndarray_copy
 from numpy.typing import NDArray
 
 __all__ = ["JpegCodec", "ReplayBufferWriter", "lowdim_keys", "read_replay_buffer", "register_jpeg_codec",
-           "stored_image"]
+           "stored_image", "zip_replay_buffer"]
 
 
 class JpegCodec(Codec):  # type: ignore[misc]
@@ -194,3 +200,25 @@ def read_replay_buffer(path: Path | str) -> dict[str, Any]:
     assert isinstance(ends_arr, zarr.Array)
     ends = np.asarray(ends_arr[:], dtype=np.int64)
     return {"data": data, "meta": {"episode_ends": ends}, "attrs": dict(root.attrs)}
+
+
+def zip_replay_buffer(folder: Path | str, out: Path | str) -> Path:
+    """Write the replay buffer ``folder`` (a ``replay_buffer.zarr`` directory) as the zip file ``out``: every
+    file stored uncompressed (the chunks are compressed already) under its path relative to ``folder``,
+    in sorted order, with a fixed timestamp, so the same folder gives the same bytes. Written beside ``out``
+    and renamed into place."""
+    src, dst = Path(folder), Path(out)
+    if not (src / ".zgroup").is_file():
+        raise ValueError(f"{src}: not a zarr format 2 group (no .zgroup)")
+    files = sorted(p for p in src.rglob("*") if p.is_file())
+    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+    try:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for f in files:
+                info = zipfile.ZipInfo(f.relative_to(src).as_posix(), date_time=(1980, 1, 1, 0, 0, 0))
+                info.external_attr = 0o644 << 16
+                zf.writestr(info, f.read_bytes(), compress_type=zipfile.ZIP_STORED)
+        os.replace(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return dst
