@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from umi_ops import se3
@@ -38,3 +39,18 @@ def test_look_at_is_opencv_camera() -> None:
     np.testing.assert_allclose(T[:3, 2], [0, 1, 0], atol=1e-12)  # z forward
     np.testing.assert_allclose(T[:3, 1], [0, 0, -1], atol=1e-12)  # y down
     assert np.isclose(np.linalg.det(T[:3, :3]), 1.0)
+
+
+def test_unwrap_rotvec_removes_the_flip_at_pi_and_keeps_the_rotation() -> None:
+    # a gripper pointing down (about pi about x) tilting through pi while it turns about z: as_rotvec flips
+    t = np.linspace(0.0, 1.0, 61)
+    rots = Rotation.from_euler("zx", np.stack([0.4 * t, np.pi - 0.3 + 0.6 * t], axis=1))
+    raw = rots.as_rotvec()
+    assert np.linalg.norm(np.diff(raw, axis=0), axis=1).max() > 5.0  # the flip is there
+    un = se3.unwrap_rotvec(raw)
+    step = (rots[:-1].inv() * rots[1:]).magnitude()
+    assert np.all(np.linalg.norm(np.diff(un, axis=0), axis=1) <= 2.0 * step + 1e-9)
+    np.testing.assert_allclose((Rotation.from_rotvec(un).inv() * rots).magnitude(), 0.0, atol=1e-9)
+    np.testing.assert_array_equal(un[0], raw[0])
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        se3.unwrap_rotvec(np.zeros(3))

@@ -11,11 +11,15 @@ one file, no file looks like an unfinished copy (a name starting with ``.`` or e
   ``settle_s`` seconds (default 120) between two looks.
 
 Folders whose name starts with ``.`` or ``_`` are ignored.
+
+What a scene's demonstrations do (:func:`scene_task`): the ``task`` of its ``manifest.yaml``, else
+for a virtual session the description of the simulated task it recorded.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,3 +78,34 @@ def is_complete(now: SceneLook, previous_signature: str | None, seconds_since_pr
     if previous_signature != now.signature:
         return False, "files changed since the last look"
     return False, f"unchanged for {seconds_since_previous:.0f} s of {settle_s:.0f} s"
+
+
+def scene_task(scene_dir: Path | str) -> str | None:
+    """The instruction a scene's demonstrations carry out: its ``manifest.yaml``'s ``task``, else the
+    description of the virtual task in ``ground_truth/session.json``; None when neither says."""
+    from umi_ops.ingest.roles import load_manifest
+
+    d = Path(scene_dir)
+    manifest = load_manifest(d)
+    if manifest is not None and manifest.get("task"):
+        return str(manifest["task"]).strip()
+    session = d / "ground_truth" / "session.json"
+    if session.is_file():
+        from umi_ops.sim.tasks import TASKS
+
+        name = json.loads(session.read_text()).get("task")
+        task = TASKS.get(str(name))
+        if task is not None:
+            return task.description
+    return None
+
+
+def dataset_task(root: Path | str, scenes: list[str]) -> str:
+    """The task text of a dataset built from ``scenes`` (under ``root/sessions``): their :func:`scene_task`
+    texts, distinct, joined by "; "; a scene that states none counts by its name."""
+    texts: list[str] = []
+    for scene in sorted(set(scenes)):
+        t = scene_task(Path(root) / "sessions" / scene) or scene
+        if t not in texts:
+            texts.append(t)
+    return "; ".join(texts)

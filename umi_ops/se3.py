@@ -91,6 +91,30 @@ def rotation_angle(R_a: FloatArray, R_b: FloatArray) -> FloatArray:
     return np.asarray(Rotation.from_matrix(rel.reshape(-1, 3, 3)).magnitude()).reshape(rel.shape[:-2])
 
 
+def unwrap_rotvec(rotvec: FloatArray) -> FloatArray:
+    """A sequence of rotation vectors (N, 3) made continuous: each one replaced by the equivalent vector
+    ``axis * (angle + 2 pi m)`` (the same rotation) nearest to its (already unwrapped) predecessor.
+
+    ``as_rotvec`` keeps angles in [0, pi]; a rotation that passes through pi flips its vector to the
+    other side (a jump of about 2 pi in length) while the rotation itself changes little. Unwrapped,
+    consecutive vectors differ by about the true rotation between them; lengths may exceed pi."""
+    rv = np.array(rotvec, dtype=np.float64, copy=True)
+    if rv.ndim != 2 or rv.shape[1] != 3:
+        raise ValueError(f"rotvec must be (N, 3), got {rv.shape}")
+    m = np.arange(-2, 3, dtype=np.float64)[:, None]  # wraps of 2 pi to try
+    for k in range(1, len(rv)):
+        prev, cur = rv[k - 1], rv[k]
+        theta = float(np.linalg.norm(cur))
+        if theta > 1e-9:
+            axis = cur / theta
+        else:  # identity: any axis; the predecessor's keeps it continuous
+            n_prev = float(np.linalg.norm(prev))
+            axis = prev / n_prev if n_prev > 1e-9 else np.array([1.0, 0.0, 0.0])
+        cand = axis[None, :] * (theta + 2.0 * np.pi * m)
+        rv[k] = cand[int(np.argmin(np.linalg.norm(cand - prev[None, :], axis=1)))]
+    return rv
+
+
 _WORLD_UP = np.array([0.0, 0.0, 1.0])
 
 

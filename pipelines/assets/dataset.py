@@ -24,7 +24,8 @@ class DatasetConfig(Config):  # type: ignore[misc]
     where: str = Field("", description="Extra SQL condition on the catalog's episodes view, e.g. 'feasible_ur5e'.")
     image_size: int = Field(224, description="Square policy image size (raw fisheye, no undistortion).")
     mirror_swap: bool = Field(False, description="UMI's digital mirror reflection of the side-mirror regions.")
-    task: str = Field("", description="Task text stored with the episodes (default: the scene names).")
+    task: str = Field("", description="Task text stored with the episodes (default: the scenes' own, from each "
+                                      "scene's manifest.yaml or virtual task; else the scene names).")
 
 
 @asset(group_name="dataset", deps=[episode_catalog], automation_condition=AutomationCondition.eager())
@@ -34,6 +35,7 @@ def training_dataset(context: AssetExecutionContext, config: DatasetConfig, umi:
     from umi_ops.catalog import select_episodes
     from umi_ops.datasets import DatasetConfig as BuildConfig
     from umi_ops.datasets import build_dataset
+    from umi_ops.scenes import dataset_task
 
     sel = select_episodes(umi.path, scenes=config.scenes, where=config.where)
     context.log.info(f"{sel.episodes.num_rows} episodes selected ({sel.sql})")
@@ -42,7 +44,7 @@ def training_dataset(context: AssetExecutionContext, config: DatasetConfig, umi:
                                   "see `umi sql \"SELECT scene, valid, reject_reason FROM episodes\"`")
     out_dir = Path(umi.path) / "artifacts" / "training_dataset" / config.name
     build = BuildConfig(image_width=config.image_size, image_height=config.image_size, mirror_swap=config.mirror_swap,
-                        task=config.task or ", ".join(sorted(set(sel.episodes.column("scene").to_pylist()))))
+                        task=config.task or dataset_task(Path(umi.path), sel.episodes.column("scene").to_pylist()))
     info = build_dataset(sel.episodes, sel.steps, sel.videos, out_dir, build,
                          progress=lambda d, n: context.log.info(f"dataset: {d}/{n} episodes"))
     per_scene: dict[str, int] = {}

@@ -84,9 +84,14 @@ def _check_lowdim(rb: dict[str, Any], eps: pa.Table, steps: pa.Table, n_robots: 
         np.testing.assert_allclose(got_pos, pos, atol=1e-6)
         rv = data[f"robot{r}_eef_rot_axis_angle"][:]
         assert rv.shape == (len(pos), 3)
-        np.testing.assert_allclose(rv, Rotation.from_quat(q, scalar_first=True).as_rotvec(), atol=1e-6)
         back = Rotation.from_rotvec(rv.astype(np.float64)).as_quat(scalar_first=True)
         np.testing.assert_allclose(np.abs(np.sum(back * q, axis=1)), 1.0, atol=1e-6)  # same rotation
+        # continuous along each episode: consecutive vectors differ by about the true rotation between them
+        rots = Rotation.from_quat(q, scalar_first=True)
+        for a, n in zip(np.r_[0, np.cumsum(n_steps)[:-1]], n_steps, strict=True):
+            jump = np.linalg.norm(np.diff(rv[a:a + n].astype(np.float64), axis=0), axis=1)
+            true = (rots[a:a + n - 1].inv() * rots[a + 1:a + n]).magnitude()
+            assert np.all(jump <= 2.0 * true + 1e-4), f"rotation vector jumps {jump.max():.2f} rad in an episode"
         w = data[f"robot{r}_gripper_width"][:]
         assert w.shape == (len(pos), 1)
         np.testing.assert_allclose(w[:, 0], s["gripper_width"], atol=1e-7)
@@ -124,7 +129,7 @@ def _check_lerobot(info: DatasetInfo, eps: pa.Table, steps: pa.Table, rb: dict[s
     np.testing.assert_array_equal(ep["dataset_from_index"].to_numpy(), np.r_[0, ends[:-1]])
     np.testing.assert_array_equal(ep["length"].to_numpy(), n_steps)
     assert ep["umi/episode_id"].to_pylist() == eps.column("episode_id").to_pylist()
-    assert ep["tasks"].to_pylist() == [[lr.tasks["__index_level_0__"][0].as_py()]] * len(n_steps)
+    assert ep["tasks"].to_pylist() == [[lr.tasks["task"][0].as_py()]] * len(n_steps)
     for k in lr.video_keys:
         t0 = ep[f"videos/{k}/from_timestamp"].to_numpy()
         np.testing.assert_allclose(t0, np.r_[0, ends[:-1]] / 10)
@@ -148,11 +153,22 @@ def _check_lerobot(info: DatasetInfo, eps: pa.Table, steps: pa.Table, rb: dict[s
     # Stats: LeRobot's equal numpy on the frames.
     np.testing.assert_allclose(lr.stats["observation.state"]["mean"], state.mean(0), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(lr.stats["observation.state"]["std"], state.std(0), rtol=1e-4, atol=1e-6)
+    for key, q in (("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)):
+        for feat, arr in (("observation.state", state), ("action", action)):
+            np.testing.assert_allclose(lr.stats[feat][key], np.quantile(arr.astype(np.float64), q, axis=0),
+                                       rtol=1e-6, atol=1e-7)
+        assert f"stats/observation.state/{key}" in ep.column_names
+        assert np.array(lr.stats[lr.video_keys[0]][key]).shape == (3, 1, 1)
+    # rotations continuous along each episode (LeRobot policies treat them as plain vectors)
+    for a, b in zip(np.r_[0, ends[:-1]], ends, strict=True):
+        for r in range(R):
+            for arr in (state, action):
+                assert np.abs(np.diff(arr[a:b, 7 * r + 3:7 * r + 6], axis=0)).max(initial=0.0) < 0.5
     np.testing.assert_allclose(lr.stats["action"]["max"], action.max(0), rtol=1e-6)
     assert lr.stats["observation.state"]["count"] == [int(ends[-1])]
     assert np.array(lr.stats["observation.images.camera0"]["mean"]).shape == (3, 1, 1)
     tasks = pq.read_table(info.paths["lerobot"] / "meta" / "tasks.parquet")
-    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["__index_level_0__"]
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
 
 
 def _check_images(info: DatasetInfo, tables: Tables, rb: dict[str, Any], picks: list[int]) -> None:

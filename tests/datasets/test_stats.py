@@ -22,6 +22,8 @@ def test_running_stats_over_batches_and_merges_equal_numpy() -> None:
     np.testing.assert_array_equal(d["min"], x.min(0))
     np.testing.assert_array_equal(d["max"], x.max(0))
     assert d["count"] == [1000]
+    for key, q in (("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)):
+        np.testing.assert_allclose(d[key], np.quantile(x, q, axis=0), rtol=1e-12)
 
 
 def test_image_stats_per_channel_in_unit_range() -> None:
@@ -40,3 +42,6 @@ def test_image_stats_per_channel_in_unit_range() -> None:
     np.testing.assert_allclose(np.array(d["max"])[:, 0, 0], f.max(0))
     assert np.array(d["mean"]).shape == (3, 1, 1)
     assert d["count"] == [10]
+    for key, q in (("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)):
+        assert np.array(d[key]).shape == (3, 1, 1)
+        np.testing.assert_allclose(np.array(d[key])[:, 0, 0], np.quantile(f, q, axis=0), rtol=1e-12, atol=1e-15)

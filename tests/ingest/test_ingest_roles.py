@@ -20,6 +20,7 @@ from umi_ops.ingest.roles import (
     load_manifest,
 )
 from umi_ops.ingest.videos import IngestResult
+from umi_ops.scenes import dataset_task, scene_task
 
 S = 1_000_000_000
 
@@ -133,10 +134,24 @@ def test_load_manifest(tmp_path: Path) -> None:
     (tmp_path / "manifest.yaml").write_text("videos:\n  GH010001.MP4: {role: mapping, gripper_id: 0}\n")
     assert load_manifest(tmp_path) == {"videos": {"GH010001.MP4": {"role": "mapping", "gripper_id": 0}}}
     for bad in ("videos:\n  A.MP4: {role: mapp}\n", "videos:\n  A.MP4: {gripper_id: -1}\n",
-                "vids: {}\n", "videos: [1, 2]\n", "videos: {A.MP4: {side: left}}\n", "videos: {a: [\n"):
+                "vids: {}\n", "videos: [1, 2]\n", "videos: {A.MP4: {side: left}}\n", "videos: {a: [\n",
+                "task: ''\n", "task: [1]\n"):
         (tmp_path / "manifest.yaml").write_text(bad)
         with pytest.raises(ManifestError, match="manifest.yaml"):
             load_manifest(tmp_path)
+
+
+def test_scene_task_from_the_manifest_else_the_virtual_task(tmp_path: Path) -> None:
+    a, b, c = tmp_path / "sessions" / "a", tmp_path / "sessions" / "b", tmp_path / "sessions" / "c"
+    for d in (a, b, c):
+        (d / "ground_truth").mkdir(parents=True)
+    (a / "manifest.yaml").write_text("task: wipe the table\nvideos: {}\n")
+    (b / "ground_truth" / "session.json").write_text('{"task": "cup_arrangement"}')
+    assert scene_task(a) == "wipe the table"
+    assert scene_task(b) == "put the cup on the saucer with its handle to the left"
+    assert scene_task(c) is None
+    assert dataset_task(tmp_path, ["c", "b", "a", "b"]) == (
+        "wipe the table; put the cup on the saucer with its handle to the left; c")
 
 
 def test_manifest_file_in_scene(tiny_session: Any, copy_scene: Any, ingest: Any, tmp_path: Path) -> None:

@@ -19,7 +19,8 @@ end, so an interrupted build leaves the previous dataset as it was::
 
 Per robot ``i`` (0 = left, 1 = right gripper) and step: ``robot{i}_eef_pos`` (TCP position,
 world frame, m), ``robot{i}_eef_rot_axis_angle`` (rotation vector of the TCP orientation in the
-world frame), ``robot{i}_gripper_width`` (m), ``robot{i}_demo_start_pose`` /
+world frame, continuous along the episode: no jump where the angle passes pi, so lengths may exceed
+pi), ``robot{i}_gripper_width`` (m), ``robot{i}_demo_start_pose`` /
 ``robot{i}_demo_end_pose`` (position + rotation vector of the episode's first / last step,
 repeated on every step, as UMI's replay buffer has them) and ``camera{i}_rgb``.
 """
@@ -168,7 +169,8 @@ def _fps(dt_ns: NDArray[np.int64], fixed: int | None) -> int:
 
 
 def _rotvec(q_wxyz: NDArray[np.float64]) -> NDArray[np.float64]:
-    return Rotation.from_quat(q_wxyz, scalar_first=True).as_rotvec()
+    """Rotation vectors of one episode's orientations, continuous along it (:func:`umi_ops.se3.unwrap_rotvec`)."""
+    return se3.unwrap_rotvec(Rotation.from_quat(q_wxyz, scalar_first=True).as_rotvec())
 
 
 def _episode_lowdim(cols: dict[str, NDArray[Any]], a: int, b: int, n_robots: int

@@ -178,17 +178,17 @@ class _ParquetFiles:
 
 
 def _tasks_table(tasks: list[str]) -> pa.Table:
-    """``meta/tasks.parquet`` as LeRobot writes it from pandas: ``task_index`` with the task strings as the index."""
-    t = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
-                  "__index_level_0__": pa.array(tasks, pa.string())})
+    """``meta/tasks.parquet`` as LeRobot (0.4 to 0.7) writes it from pandas: ``task_index`` with the task strings
+    as the index, named ``task`` (``pd.Index(tasks, name="task")``)."""
+    t = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
     pandas_meta = {
-        "index_columns": ["__index_level_0__"],
+        "index_columns": ["task"],
         "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
                             "metadata": {"encoding": "UTF-8"}}],
         "columns": [
             {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
              "metadata": None},
-            {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object",
+            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
              "metadata": None},
         ],
         "creator": {"library": "pyarrow", "version": pa.__version__},

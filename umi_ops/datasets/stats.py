@@ -1,10 +1,14 @@
-"""Streaming normalization statistics: min, max, mean, std, count per component.
+"""Streaming normalization statistics: min, max, mean, std, count and quantiles per component.
 
 Vectors: batches are folded in with the parallel form of Welford's update (Chan et al.), so
 a dataset's statistics come out of one pass over its episodes without holding them. Images:
 per channel over all pixels, in [0, 1], from exact 256-bin histograms, reported with
 LeRobot's image stat shape (3, 1, 1); ``count`` is the number of samples (frames), as
 LeRobot counts them.
+
+Quantiles (LeRobot's ``q01, q10, q50, q90, q99``, which quantile normalization needs) are exact:
+numpy's default (linear) quantile of every sample seen, for images computed from the histograms.
+Vectors keep their samples for them (8 bytes per component per frame).
 """
 
 from __future__ import annotations
@@ -15,7 +19,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["ImageStats", "RunningStats"]
+__all__ = ["QUANTILES", "ImageStats", "RunningStats", "quantile_key"]
+
+#: LeRobot's default quantiles (``lerobot.datasets.compute_stats.DEFAULT_QUANTILES``).
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+
+
+def quantile_key(q: float) -> str:
+    """LeRobot's name of quantile ``q``: 0.01 -> ``q01``, 0.5 -> ``q50``."""
+    return f"q{round(q * 100):02d}"
 
 
 class RunningStats:
@@ -28,6 +40,7 @@ class RunningStats:
         self.m2 = np.zeros(shape)  # sum of squared deviations from the mean
         self.min = np.full(shape, np.inf)
         self.max = np.full(shape, -np.inf)
+        self._values: list[NDArray[np.float64]] = []  # the samples, for exact quantiles
 
     def _fold(self, n: int, mean: NDArray[np.float64], m2: NDArray[np.float64],
               lo: NDArray[np.float64], hi: NDArray[np.float64]) -> None:
@@ -48,11 +61,21 @@ class RunningStats:
             return
         m = x.mean(axis=0)
         self._fold(len(x), m, ((x - m) ** 2).sum(axis=0), x.min(axis=0), x.max(axis=0))
+        self._values.append(x.copy())
 
     def merge(self, other: RunningStats) -> None:
         if other.shape != self.shape:
             raise ValueError(f"cannot merge statistics of shape {other.shape} into {self.shape}")
         self._fold(other.n, other.mean, other.m2, other.min, other.max)
+        self._values.extend(other._values)
+
+    def quantiles(self, qs: tuple[float, ...] = QUANTILES) -> dict[str, NDArray[np.float64]]:
+        """``{"q01": ..., ...}``: numpy's linear quantiles of every sample, each of ``shape``."""
+        if not self.n:
+            raise ValueError("no samples")
+        x = np.concatenate(self._values, axis=0)
+        self._values = [x]
+        return {quantile_key(q): v for q, v in zip(qs, np.quantile(x, qs, axis=0), strict=True)}
 
     @property
     def std(self) -> NDArray[np.float64]:
@@ -63,7 +86,8 @@ class RunningStats:
         if not self.n:
             raise ValueError("no samples")
         return {"min": self.min.tolist(), "max": self.max.tolist(), "mean": self.mean.tolist(),
-                "std": self.std.tolist(), "count": [int(self.n if count is None else count)]}
+                "std": self.std.tolist(), "count": [int(self.n if count is None else count)],
+                **{k: v.tolist() for k, v in self.quantiles().items()}}
 
 
 class ImageStats:
@@ -94,8 +118,27 @@ class ImageStats:
         self.hist += other.hist
         self.frames += other.frames
 
+    def quantiles(self, qs: tuple[float, ...] = QUANTILES) -> dict[str, NDArray[np.float64]]:
+        """``{"q01": (C,), ...}`` in [0, 1]: numpy's linear quantile of every pixel value, per channel, read off
+        the histograms (the order statistics either side of each quantile's position, interpolated)."""
+        n = self.hist.sum(axis=1)
+        if not n.all():
+            raise ValueError("no samples")
+        cum = np.cumsum(self.hist, axis=1)  # (C, 256): number of pixels <= value
+        out: dict[str, NDArray[np.float64]] = {}
+        for q in qs:
+            vals = []
+            for c in range(len(n)):
+                h = (int(n[c]) - 1) * q  # position in the sorted pixels
+                lo, hi = int(np.floor(h)), int(np.ceil(h))
+                v_lo, v_hi = (int(np.searchsorted(cum[c], k, side="right")) for k in (lo, hi))
+                vals.append((v_lo + (h - lo) * (v_hi - v_lo)) / 255.0)
+            out[quantile_key(q)] = np.array(vals)
+        return out
+
     def to_dict(self) -> dict[str, list[Any]]:
-        """LeRobot's image layout: ``min, max, mean, std`` of shape (C, 1, 1) in [0, 1], ``count`` = [frames]."""
+        """LeRobot's image layout: ``min, max, mean, std`` and the quantiles of shape (C, 1, 1) in [0, 1],
+        ``count`` = [frames]."""
         n = self.hist.sum(axis=1)
         if not n.all():
             raise ValueError("no samples")
@@ -105,5 +148,5 @@ class ImageStats:
         nz = self.hist > 0
         lo = np.array([v[np.flatnonzero(r)[0]] for r in nz])
         hi = np.array([v[np.flatnonzero(r)[-1]] for r in nz])
-        return {k: [[[float(x)]] for x in a] for k, a in
-                (("min", lo), ("max", hi), ("mean", mean), ("std", np.sqrt(var)))} | {"count": [self.frames]}
+        named = [("min", lo), ("max", hi), ("mean", mean), ("std", np.sqrt(var)), *self.quantiles().items()]
+        return {k: [[[float(x)]] for x in a] for k, a in named} | {"count": [self.frames]}

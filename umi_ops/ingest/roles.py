@@ -58,12 +58,14 @@ Rules (:func:`assign_roles`), applied to the videos whose status is ``ok``:
 
 Manifest (:func:`load_manifest`): ``<scene_dir>/manifest.yaml`` overrides the guesses::
 
+    task: put the cup on the saucer with its handle to the left
     videos:
       GH010001.MP4: {role: mapping, gripper_id: 0}
       GH010002.MP4: {role: gripper_calibration}
       GH010003.MP4: {gripper_id: 1}
 
-Keys are file names of ``raw_videos/``; each entry may give ``role`` (one of :data:`ROLES`)
+``task`` (optional) is the instruction the scene's demonstrations carry out, stored with the
+training datasets built from it (:func:`umi_ops.scenes.scene_task`). Keys of ``videos`` are file names of ``raw_videos/``; each entry may give ``role`` (one of :data:`ROLES`)
 and/or ``gripper_id`` (int >= 0, or null for unknown). An overridden value says "manifest"
 in ``role_reason``. A serial with a manifest mapping video gets no guessed one. The manifest
 applies to usable videos only (it cannot make a broken file ``ok``); entries naming files
@@ -441,9 +443,12 @@ def _manifest_entries(manifest: Mapping[str, Any] | None, where: str = "manifest
         return {}
     if not isinstance(manifest, Mapping):
         raise ManifestError(f"{where}: expected a mapping with a 'videos' key, got {type(manifest).__name__}")
-    unknown = set(manifest) - {"videos"}
+    unknown = set(manifest) - {"videos", "task"}
     if unknown:
-        raise ManifestError(f"{where}: unknown top-level keys {sorted(unknown)} (expected only 'videos')")
+        raise ManifestError(f"{where}: unknown top-level keys {sorted(unknown)} (expected 'videos' and 'task')")
+    task = manifest.get("task")
+    if task is not None and (not isinstance(task, str) or not task.strip()):
+        raise ManifestError(f"{where}: 'task' must be a non-empty text, got {task!r}")
     videos = manifest.get("videos") or {}
     if not isinstance(videos, Mapping):
         raise ManifestError(f"{where}: 'videos' must map file names to entries, got {type(videos).__name__}")

@@ -45,6 +45,7 @@ class DemoPlan:
 
 class Task(Protocol):
     name: str
+    description: str  # the instruction, as a person would give it (stored with training datasets)
     gripper_counts: tuple[int, ...]  # supported numbers of grippers
     object_names: tuple[str, ...]
 

@@ -23,6 +23,7 @@ GRASP_INSET = 0.035  # TCP this far inboard of each box end
 
 class BoxLift:
     name: str = "box_lift"
+    description: str = "lift the long box with both hands, carry it and put it down"
     gripper_counts: tuple[int, ...] = (2,)
     object_names: tuple[str, ...] = ("box",)
 

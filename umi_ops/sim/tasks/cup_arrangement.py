@@ -81,6 +81,7 @@ def headings(start_xy: FloatArray, cup: FloatArray, delta: float) -> tuple[float
 
 class CupArrangement:
     name: str = "cup_arrangement"
+    description: str = "put the cup on the saucer with its handle to the left"
     gripper_counts: tuple[int, ...] = (1,)
     object_names: tuple[str, ...] = ("cup", "saucer")
 

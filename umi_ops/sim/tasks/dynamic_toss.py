@@ -152,6 +152,7 @@ def objects_in_bins(objects: dict[str, FloatArray]) -> list[bool]:
 
 class DynamicToss:
     name: str = "dynamic_toss"
+    description: str = "toss each cube into its bin"
     gripper_counts: tuple[int, ...] = (1,)
     object_names: tuple[str, ...] = OBJECTS
     clear_far_edge: bool = True  # the cubes fly over the table's far edge
