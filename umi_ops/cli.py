@@ -28,10 +28,14 @@ def sql(
 
     from umi_ops.catalog import format_table, query
 
+    if not statement.strip():
+        typer.echo('error: empty SQL statement; e.g. umi sql "SELECT scene, count(*) FROM episodes GROUP BY scene"',
+                   err=True)
+        raise typer.Exit(2)
     try:
         cols, rows = query(data_root(root), statement)
     except (FileNotFoundError, duckdb.Error) as e:
-        typer.echo(f"error: {e}".splitlines()[0], err=True)
+        typer.echo(f"error: {e}", err=True)  # DuckDB's whole message: hints, candidates and the LINE ... ^ marker
         raise typer.Exit(2) from None
     typer.echo(format_table(cols, rows))
 

@@ -26,6 +26,11 @@ def test_catalog_views_union_scenes(tmp_path: Path) -> None:
     assert r.exit_code == 0 and "5" in r.output and "(1 row)" in r.output
     bad = CliRunner().invoke(app, ["sql", "SELECT * FROM nope", "--data-root", str(tmp_path)])
     assert bad.exit_code != 0 and "nope" in bad.output
+    typo = CliRunner().invoke(app, ["sql", "SELECT * FROM video", "--data-root", str(tmp_path)])
+    assert typo.exit_code == 2 and 'Did you mean "videos"' in typo.output and "LINE 1:" in typo.output
+    empty = CliRunner().invoke(app, ["sql", "  ", "--data-root", str(tmp_path)])
+    assert empty.exit_code == 2 and "empty SQL statement" in empty.output and "Traceback" not in empty.output
+    assert len(empty.output.strip().splitlines()) == 1
 
 
 def test_sql_without_catalog_says_so(tmp_path: Path) -> None:
