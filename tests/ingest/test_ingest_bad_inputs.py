@@ -34,6 +34,7 @@ def bad_scene(tiny_session: Any, copy_scene: Any, write_clip: Any, tmp_path_fact
     (raw / "GH019002.MP4").write_bytes(b"")
     (raw / "x.MP4").write_text("these are my notes, not a video\n")
     shutil.copyfile(raw / "GH010002.MP4", raw / "GH019003.MP4")  # the same file under a second name
+    shutil.copyfile(raw / "GH010003.MP4", raw / "COPY_OF_DEMO.MP4")  # a copy first by name: the camera's is kept
     start = min(v["start_time_ns"] for v in tiny_session.videos)
     frames = _decoded_frames(raw / "GH010001.MP4")
     write_clip(raw / "PXL_0001.MP4", serial="none", start_time_ns=start, telemetry=False, frames=frames,
@@ -49,7 +50,7 @@ def bad_result(bad_scene: Path, ingest: Any) -> IngestResult:
 
 def test_every_file_has_one_row(bad_scene: Path, bad_result: IngestResult) -> None:
     reg = scan_raw_videos(bad_scene)
-    assert bad_result.videos.num_rows == reg.num_rows == 9
+    assert bad_result.videos.num_rows == reg.num_rows == 10
     assert bad_result.videos["file_name"].to_pylist() == sorted(reg["file_name"].to_pylist())
 
 
@@ -60,6 +61,7 @@ def test_every_file_has_one_row(bad_scene: Path, bad_result: IngestResult) -> No
         ("GH019002.MP4", "error", ["GH019002.MP4", "empty file (0 bytes)"]),
         ("x.MP4", "error", ["x.MP4", "not an MP4"]),
         ("GH019003.MP4", "duplicate", ["GH019003.MP4", "same content as GH010002.MP4"]),
+        ("COPY_OF_DEMO.MP4", "duplicate", ["COPY_OF_DEMO.MP4", "same content as GH010003.MP4"]),
         ("PXL_0001.MP4", "error", ["PXL_0001.MP4", "no GPMF telemetry"]),
         ("GH019004.MP4", "error", ["GH019004.MP4", "+2.00 days from the scene's median start"]),
     ],

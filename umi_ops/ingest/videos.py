@@ -6,7 +6,9 @@ into three tables, each with its schema defined once here:
 
 - ``videos`` (:data:`VIDEOS_SCHEMA`): exactly one row per registry row, sorted by ``file_name``.
   ``status`` is ``ok``; ``error`` (the file cannot be used; ``error`` names the file and the
-  reason); ``duplicate`` (byte-identical to a file earlier by name, which ``error`` names) or
+  reason); ``duplicate`` (byte-identical to another file, the original, which ``error`` names: the one
+  with a name as the camera writes it, GH010001.MP4 or GX.., GOPR.., GP.., before any other, then the
+  first by name) or
   ``rejected`` (a usable video that the pipeline must not use, e.g. an unpaired demo in a
   two-camera scene; ``error`` says why). Role, gripper and pairing: :mod:`umi_ops.ingest.roles`.
 - ``frames`` (:data:`FRAMES_SCHEMA`): one row per video frame of the ``ok`` and ``rejected``
@@ -24,7 +26,7 @@ files whose stems collide, e.g. ``A.MP4`` and ``A.MOV``).
 Checks, each giving its row a status and a reason while the rest of the scene goes on: a
 registry error, a zero-byte file, anything :func:`~umi_ops.gopro.reader.read_gopro` refuses
 (not an MP4, truncated, no GPMF telemetry as in a phone video), no video track, no start time,
-no IMU, undecodable video data; a file whose sha256 equals an earlier one (``duplicate``); a
+no IMU, undecodable video data; a file whose sha256 equals the original's (``duplicate``); a
 start more than a day from the scene's median start; one camera serial whose recordings
 overlap in time by more than a second, which one camera cannot do (two cameras reporting the
 same serial: every overlapping recording gets ``error``).
@@ -36,8 +38,9 @@ so memory does not grow with the length of a video. The same input gives identic
 from __future__ import annotations
 
 import datetime as _dt
+import re
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -301,6 +304,23 @@ def _decode_features(v: _Video, path: Path, sampler: TagSampler, tags: TagConfig
     v.gopro = None  # the IMU arrays live on in v.imu; the rest is not needed
 
 
+_CAMERA_NAME = re.compile(r"^(G[HXLP]\d{6}|GOPR\d{4}|GP\d{6})\.MP4$", re.IGNORECASE)
+
+
+def _originals(rows: Sequence[Mapping[str, Any]]) -> dict[str, str]:
+    """sha256 -> the file name kept as the original among byte-identical files: a camera's own name
+    (GH010001.MP4, GX.., GOPR.., GP..) before a copy's (COPY_OF_DEMO.MP4), then the first by name."""
+    out: dict[str, str] = {}
+    for r in rows:
+        sha, name = r.get("sha256"), str(r["file_name"])
+        if not sha or r.get("error") or r.get("size_bytes") == 0:
+            continue
+        key = (not _CAMERA_NAME.match(name), name)
+        if sha not in out or key < (not _CAMERA_NAME.match(out[sha]), out[sha]):
+            out[str(sha)] = name
+    return out
+
+
 def ingest_scene(
     scene_dir: Path,
     registry: pa.Table,
@@ -333,7 +353,7 @@ def ingest_scene(
             progress(done, total)
 
     videos: list[_Video] = []
-    first_by_sha: dict[str, str] = {}
+    original_of = _originals(rows)
     for r in rows:
         name = str(r["file_name"])
         row: dict[str, Any] = {f.name: None for f in VIDEOS_SCHEMA}
@@ -349,11 +369,9 @@ def ingest_scene(
             v.fail(str(r["error"]))
         elif r.get("size_bytes") == 0:
             v.fail(f"{path}: empty file (0 bytes)")
-        elif sha and sha in first_by_sha:
-            v.fail(f"{path}: same content as {first_by_sha[sha]} (sha256 {sha[:16]}...)", status="duplicate")
+        elif sha and original_of.get(sha, name) != name:
+            v.fail(f"{path}: same content as {original_of[sha]} (sha256 {sha[:16]}...)", status="duplicate")
         else:
-            if sha:
-                first_by_sha[sha] = name
             try:
                 _read_facts(v, path)
             except GoProError as e:
