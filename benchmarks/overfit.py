@@ -35,7 +35,8 @@ OUT = Path(__file__).parent / "out" / "overfit"
 
 
 def demo_starts(dataset: Path, root: Path, n: int) -> list[tuple[str, EpisodeStart]]:
-    """(episode id, its start: objects and TCP pose at its first step) of the dataset's first ``n`` episodes."""
+    """(episode id, its start: objects, TCP pose and finger width at its first step) of the dataset's first ``n``
+    episodes."""
     eps = pq.read_table(dataset / "episodes.parquet").to_pylist()[:n]
     steps_of = {scene: load_filtered_episodes(root, scene)[1] for scene in {str(e["scene"]) for e in eps}}
     out = []
@@ -43,7 +44,8 @@ def demo_starts(dataset: Path, root: Path, n: int) -> list[tuple[str, EpisodeSta
         scene_dir = root / "sessions" / str(e["scene"])
         demo = demo_episode(steps_of[str(e["scene"])], str(e["episode_id"]))
         objs = initial_objects(scene_dir, demo.video_ids[0], demo.frame_idx[0], session_task(scene_dir).sim_task.object_names)
-        out.append((demo.episode_id, EpisodeStart(objects=objs, start_poses=(demo.T_world_tcp[0, 0],))))
+        out.append((demo.episode_id, EpisodeStart(objects=objs, start_poses=(demo.T_world_tcp[0, 0],),
+                                                  start_widths=(float(demo.width[0, 0]),))))
     return out
 
 

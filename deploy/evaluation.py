@@ -102,13 +102,15 @@ class EpisodeResult:
 @dataclass(frozen=True)
 class EpisodeStart:
     """A given start of an episode instead of the task's seeded draw (the open-loop replay of a recorded demo,
-    :mod:`deploy.replay`): the objects' world poses, per arm the TCP start pose and the base placement (None:
-    the task's), and the task time (at speed 1) the episode may take (None: the task's ``max_duration_s``)."""
+    :mod:`deploy.replay`): the objects' world poses, per arm the TCP start pose, the finger width and the base
+    placement (None: the task's), and the task time (at speed 1) the episode may take (None: the task's
+    ``max_duration_s``)."""
 
     objects: dict[str, FloatArray]
     start_poses: tuple[FloatArray, ...] | None = None
     placements: tuple[RobotPlacement, ...] | None = None
     max_duration_s: float | None = None
+    start_widths: tuple[float, ...] | None = None
 
 
 class PolicyRunner(ABC):
@@ -187,11 +189,14 @@ def setup_episode(cfg: RolloutConfig, episode: int, calibrations: list[LatencyCa
         return _franky_setup(cfg, task, rng, calibrations, runner)
     placements = start.placements if start is not None else None
     poses = start.start_poses if start is not None else None
-    for what, given in (("start poses", poses), ("placements", placements)):
+    widths = start.start_widths if start is not None else None
+    for what, given in (("start poses", poses), ("placements", placements), ("start widths", widths)):
         if given is not None and len(given) != task.n_arms:
             raise ValueError(f"{task.name} has {task.n_arms} arm(s), the episode start gives {len(given)} {what}")
     arm_cfgs = [SimArmConfig(robot=cfg.robot, control_hz=cfg.control_hz,
-                             placement=placements[i] if placements is not None else task.placement(cfg.robot, i))
+                             placement=placements[i] if placements is not None else task.placement(cfg.robot, i),
+                             gripper_init=float(np.clip(widths[i] if widths is not None else task.start_width(i),
+                                                        0.0, SimArmConfig.gripper_max_width)))
                 for i in range(task.n_arms)]
     lats = [replace(cfg.latencies, seed=s + i) for i in range(task.n_arms)]
     wrist = runner.wrist_size or cfg.wrist_size

@@ -233,7 +233,7 @@ def replay_episode(cfg: RolloutConfig, index: int, demo: DemoEpisode, objects: d
         raise ReplayError(f"episode {demo.episode_id} has {len(demo.T_world_tcp)} gripper(s), task {task.name} "
                           f"{task.n_arms} arm(s)")
     start = EpisodeStart(objects=objects, start_poses=tuple(demo.T_world_tcp[:, 0]), placements=tuple(placements),
-                         max_duration_s=demo.duration_s + 1.0)
+                         max_duration_s=demo.duration_s + 1.0, start_widths=tuple(float(w) for w in demo.width[:, 0]))
     res = run_episode(cfg, index, list(calibrations), ReplayRunner(demo), start=start)
     r = res.row
     return {"scene": scene, "episode_id": demo.episode_id, "robot": cfg.robot, "speed": r["speed"],

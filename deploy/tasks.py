@@ -81,6 +81,11 @@ class DeployTask(Protocol):
         """World TCP pose each episode starts from (the arm is moved there by IK before the clock starts)."""
         ...
 
+    def start_width(self, arm: int) -> float:
+        """Finger width (m) each episode starts with: where the demonstrations start, so that the first
+        wrist image shows the fingers as the demos' first frames do."""
+        ...
+
     def sample_objects(self, rng: np.random.Generator) -> dict[str, FloatArray]: ...
 
     def plan(self, start: list[FloatArray], width: list[float], objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
@@ -113,6 +118,9 @@ class CupArrangementTask:
     def start_pose(self, arm: int) -> FloatArray:
         (x, y, z), yaw, pitch, width = cup.START
         return key(np.array([x, y, z]), yaw, pitch, width).T
+
+    def start_width(self, arm: int) -> float:
+        return float(cup.START[3])
 
     def sample_objects(self, rng: np.random.Generator) -> dict[str, FloatArray]:
         return cup.sample_objects(rng)  # the demonstrations' own distribution
@@ -182,7 +190,10 @@ class DynamicTossTask:
         return RobotPlacement(x=0.0, y=-0.55, z=0.0, yaw=math.pi / 2)
 
     def start_pose(self, arm: int) -> FloatArray:
-        return key(np.array([0.0, -0.1, 0.35]), 0.0, 0.8, 0.07).T
+        return key(np.array([0.0, -0.1, 0.35]), 0.0, 0.8, self.start_width(arm)).T
+
+    def start_width(self, arm: int) -> float:
+        return 0.07
 
     def sample_objects(self, rng: np.random.Generator) -> dict[str, FloatArray]:
         return self.sim_task.sample_objects(rng)  # type: ignore[attr-defined, no-any-return]
@@ -223,7 +234,10 @@ class BoxLiftTask:
 
     def start_pose(self, arm: int) -> FloatArray:
         side = -1 if arm == 0 else 1
-        return key(np.array([side * 0.3, 0.0, 0.22]), side * math.pi / 2, 0.6, 0.07).T
+        return key(np.array([side * 0.3, 0.0, 0.22]), side * math.pi / 2, 0.6, self.start_width(arm)).T
+
+    def start_width(self, arm: int) -> float:
+        return 0.07
 
     def sample_objects(self, rng: np.random.Generator) -> dict[str, FloatArray]:
         p = np.array([rng.uniform(-0.04, 0.04), rng.uniform(0.08, 0.16), box.BOX_HALF[2]])

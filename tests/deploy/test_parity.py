@@ -350,6 +350,30 @@ def test_setup_episode_spaces_chunks_by_the_checkpoints_dt(case: Case) -> None:
         world.close()
 
 
+def test_episodes_start_with_the_demonstrations_finger_width(case: Case) -> None:
+    """The first wrist image shows the fingers where the demos' first frames do: the task's start width (not the
+    gripper fully open), or a given start's own (a replayed demo's first width)."""
+    runner = LearnedRunner(case.checkpoint)
+    n = case.spec.n_robots
+    cfg = _rollout(n, speed=1.0)
+    task = cfg.task_def
+    for start, want in ((None, [task.start_width(i) for i in range(n)]), ("given", [0.061 + 0.004 * i for i in range(n)])):
+        given = None
+        if start is not None:
+            world, _ = evaluation.setup_episode(cfg, 0, [calibration()] * n, runner)
+            objects = world.object_poses()
+            world.close()
+            given = evaluation.EpisodeStart(objects=objects, start_widths=tuple(want))
+        world, ctl = evaluation.setup_episode(cfg, 0, [calibration()] * n, runner, start=given)
+        try:
+            world.sleep(0.3)
+            obs = ctl.get_obs()
+            assert [r.gripper_width[-1] for r in obs.robots] == pytest.approx(want, abs=1e-6)
+        finally:
+            world.close()
+    assert task.start_width(0) < 0.08  # the demos start with the fingers part closed
+
+
 def _capture(monkeypatch: pytest.MonkeyPatch) -> list[tuple[RolloutConfig, PolicyRunner]]:
     """Replace run_evaluation by a recorder of what it is given (no episode runs)."""
     calls: list[tuple[RolloutConfig, PolicyRunner]] = []
