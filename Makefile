@@ -37,7 +37,7 @@ demo: setup
 	$(BIN)/umi sql "SELECT file_name, tracked, inertial, lost, round(kept_fraction, 4) AS kept FROM localization WHERE scene = 'demo_cup' ORDER BY file_name"
 	$(BIN)/umi sql "SELECT episode_id, valid, round(duration_s, 1) AS seconds, n_steps, feasible_ur5e, feasible_franka, left(coalesce(reject_reason, infeasible_reason_ur5e, infeasible_reason_franka, ''), 100) AS why FROM episodes WHERE scene = 'demo_cup' ORDER BY episode_id"
 	$(BIN)/umi dataset --scene demo_cup
-	OMP_NUM_THREADS=2 $(BIN)/umi train --dataset $(UMI_DATA)/artifacts/training_dataset/default --out $(UMI_DATA)/checkpoints/demo_cup --preset small --max-steps 150 --batch-size 16 --warmup-steps 20 --val-every 150 --checkpoint-every 50 --val-fraction 0.125 --no-progress
+	OMP_NUM_THREADS=2 $(BIN)/umi train --dataset $(UMI_DATA)/artifacts/training_dataset/default --out $(UMI_DATA)/checkpoints/demo_cup --preset small --max-steps 150 --batch-size 16 --warmup-steps 20 --val-every 150 --checkpoint-every 50 --val-fraction 0.125
 	$(BIN)/umi calibrate-latency --robot ur5e
 	$(BIN)/umi calibrate-latency --robot franka
 	$(BIN)/umi evaluate --checkpoint demo_cup --task cup_arrangement --robot ur5e --robot franka --episodes 3

@@ -242,3 +242,22 @@ def test_snapshots_and_train_episode_limit(single: Path, tmp_path: Path) -> None
     assert all(torch.equal(final[k], last[k]) for k in final)
     with pytest.raises(ValueError, match="train_episodes_limit"):
         tiny_config(train_episodes_limit=0)
+
+
+def test_progress_lines_when_the_output_is_not_a_terminal(single: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str],
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """To a log file (as `make demo` runs it) the trainer prints lines, not bar redraws: a start line, one every
+    PROGRESS_LINE_S with step, loss, samples/s and ETA, the last step's, and a line per validation."""
+    import umi_ops.policy.train as train_mod
+
+    monkeypatch.setattr(train_mod, "PROGRESS_LINE_S", 0.0)  # every step
+    train(single, tmp_path / "run", tiny_config(max_steps=3, val_every=3), progress=True)
+    out = capsys.readouterr()
+    lines = out.out.splitlines()
+    assert lines[0].startswith("train: step 0/3,") and "training samples" in lines[0]
+    steps = [ln for ln in lines if ln.startswith("train: step ") and "samples/s" in ln]
+    assert [ln.split()[2] for ln in steps] == ["1/3", "2/3", "3/3"]
+    assert "(100 %)" in steps[-1] and "ETA 0s" in steps[-1] and "loss " in steps[-1]
+    assert any(ln.startswith("step 3: val loss") and "action error" in ln for ln in lines)
+    assert "\r" not in out.out + out.err  # no bar redraws in a log

@@ -35,6 +35,7 @@ import json
 import math
 import os
 import random
+import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -398,6 +399,19 @@ def _validate(policy: DiffusionPolicy, loader: DataLoader[dict[str, Tensor]], cf
     return out
 
 
+PROGRESS_LINE_S = 30.0  # seconds between progress lines when the output is not a terminal
+
+
+def _duration(s: float) -> str:
+    """``1h02m``, ``3m05s``, ``42s`` (``?`` when unknown)."""
+    if not math.isfinite(s):
+        return "?"
+    n = round(s)
+    h, rem = divmod(n, 3600)
+    m, sec = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else (f"{m}m{sec:02d}s" if m else f"{sec}s")
+
+
 def train(
     dataset_dir: str | Path,
     out_dir: str | Path,
@@ -548,11 +562,18 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
             dist.barrier()
 
     out.mkdir(parents=True, exist_ok=True)
-    bar = tqdm(total=cfg.max_steps, initial=step, disable=not (progress and d.main), desc="train", unit="step",
+    # A bar on a terminal; to a log file (not a terminal) a line every PROGRESS_LINE_S instead of bar redraws.
+    show = progress and d.main
+    interactive = show and sys.stderr.isatty()
+    bar = tqdm(total=cfg.max_steps, initial=step, disable=not interactive, desc="train", unit="step",
                dynamic_ncols=True)
+    say = bar.write if interactive else (lambda text: print(text, flush=True))
     model.train()
     window: list[float] = []
     n_samples, t_loop = 0, time.perf_counter()
+    first_step, t_line = step, t_loop
+    if show and not interactive:
+        say(f"train: step {step}/{cfg.max_steps}, {len(train_ds)} training samples, batch {batch_size * d.world}")
     try:
         while step < cfg.max_steps:
             epoch, within = divmod(step, steps_per_epoch)
@@ -580,11 +601,18 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
                     window = []
                 bar.update(1)
                 bar.set_postfix(loss=f"{lv:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
+                now = time.perf_counter()
+                if show and not interactive and (now - t_line >= PROGRESS_LINE_S or step == cfg.max_steps):
+                    t_line = now
+                    rate = (step - first_step) / max(now - t_loop, 1e-9)
+                    eta = (cfg.max_steps - step) / rate if rate > 0 else math.inf
+                    say(f"train: step {step}/{cfg.max_steps} ({100 * step / cfg.max_steps:.0f} %), loss {lv:.4f}, "
+                        f"{rate * batch_size * d.world:.1f} samples/s, ETA {_duration(eta)}")
                 if step % cfg.val_every == 0 or step == cfg.max_steps:
                     validate(step)
                     if d.main and val_history and progress:
                         v = val_history[-1]
-                        bar.write(f"step {step}: val loss {v['val_loss']:.4f}, action error {v['pos_mm']:.1f} mm, "
+                        say(f"step {step}: val loss {v['val_loss']:.4f}, action error {v['pos_mm']:.1f} mm, "
                                   f"{v['rot_deg']:.2f} deg, width {v['width_mm']:.1f} mm (mean-action reference "
                                   f"{v['pos_mm_spread']:.1f} mm, {v['rot_deg_spread']:.2f} deg)")
                 if (step % cfg.checkpoint_every == 0 or step == cfg.max_steps
