@@ -283,6 +283,16 @@ class SimArm:
         q_near = q - 2 * np.pi * turns
         ok = (q_near >= self._q_min) & (q_near <= self._q_max)
         q = np.where(ok, q_near, q)
+        # settle where the controller's own IK (with its null-space pull) comes to rest at this pose, so that the
+        # arm does not start an episode by sliding along its null space (a redundant arm would move its TCP on
+        # the way, under its joint velocity and acceleration limits)
+        for _ in range(2000):
+            self.q = q
+            q_next = self._solve_ik(T)
+            done = float(np.max(np.abs(q_next - q))) < 1e-7
+            q = q_next
+            if done:
+                break
         self.q, self.v, self._q_des_prev = q.copy(), np.zeros_like(q), q.copy()
         self._set_q(self.data, self.q)
         err = float(np.linalg.norm(self._tcp(self.data)[:3, 3] - T[:3, 3]))
@@ -347,13 +357,26 @@ class SimArm:
             mujoco.mju_subQuat(dq_local, q_target, q_site)  # rotation from the site to the target, site frame
             err = np.concatenate([T_target[:3, 3] - d.site_xpos[self._site], R @ dq_local])
             mujoco.mj_jacSite(m, d, jacp, jacr, self._site)
-            J = np.vstack([jacp[:, self._dofadr], jacr[:, self._dofadr]])  # (6, n)
-            JJt = J @ J.T + cfg.ik_damping * np.eye(6)
-            dq = J.T @ np.linalg.solve(JJt, err)
-            if n > 6 and cfg.nullspace_gain > 0:
-                N = np.eye(n) - J.T @ np.linalg.solve(JJt, J)
-                dq += N @ (cfg.nullspace_gain * (self._q_rest - q))
-            q = np.clip(q + dq, self._q_min, self._q_max)
+            J_all = np.vstack([jacp[:, self._dofadr], jacr[:, self._dofadr]])  # (6, n)
+            # Joint clamping: a joint the step would push past its limit is held there and the step solved again
+            # with the others, so the pose is still reached (a clipped step would leave the error in place, and on
+            # a redundant arm the null-space pull would settle at a limit some centimetres off the target).
+            locked = np.zeros(n, dtype=bool)
+            for _ in range(n):
+                free = ~locked
+                J = J_all[:, free]
+                JJt = J @ J.T + cfg.ik_damping * np.eye(6)
+                dq = np.zeros(n)
+                dq[free] = J.T @ np.linalg.solve(JJt, err)
+                if free.sum() > 6 and cfg.nullspace_gain > 0:
+                    N = np.eye(int(free.sum())) - J.T @ np.linalg.solve(JJt, J)
+                    dq[free] += N @ (cfg.nullspace_gain * (self._q_rest - q)[free])
+                q_new = q + dq
+                over = free & ((q_new < self._q_min) | (q_new > self._q_max))
+                if not over.any():
+                    break
+                locked |= over
+            q = np.clip(q_new, self._q_min, self._q_max)
         return q
 
     def _tick(self) -> None:

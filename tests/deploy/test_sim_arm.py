@@ -115,3 +115,21 @@ def test_camera_frames_arrive_late_in_order_without_capture_time() -> None:
     arm.sleep(0.5)
     assert last is not None and arm.read_camera() is not None
     assert arm.read_camera().frame_idx <= last.frame_idx + 10  # only those in flight at the stall arrived
+
+
+@pytest.mark.parametrize("robot", ["ur5e", "franka"])
+def test_teleported_arm_holds_its_pose(robot: str) -> None:
+    """Put at a start pose close to the base (a recorded demo's; the FR3's elbow near its limit there), the arm
+    stays put: teleport settles where the controller's IK rests, and IK holds a joint at its limit instead of
+    clipping its step (which left the FR3 sliding 36 mm along its null space in half a second)."""
+    T = np.array([[0.985201, 0.082795, -0.150078, 0.057214],
+                  [0.168512, -0.627992, 0.759757, -0.131261],
+                  [-0.031344, -0.773803, -0.63265, 0.248591],
+                  [0.0, 0.0, 0.0, 1.0]])
+    T[:3, :3] = Rotation.from_matrix(T[:3, :3]).as_matrix()  # re-orthonormalized after rounding
+    arm = SimArm(SimArmConfig(robot=robot))
+    arm.connect()
+    assert arm.teleport(T) < 1e-3
+    arm.sleep(0.5)
+    drift = np.linalg.norm(arm.read_state().T_world_tcp[:3, 3] - T[:3, 3])
+    assert drift < 1e-3, f"{robot} drifted {drift * 1000:.1f} mm from its start pose"
