@@ -35,6 +35,8 @@ def train_command(
     num_workers: Annotated[int, typer.Option(help="DataLoader worker processes.")] = 0,
     snapshot_every: Annotated[int, typer.Option(help="Also keep the checkpoint of every N-th step in "
                                                 "OUT/snapshots/step_<N>/ (0: none; for learning curves).")] = 0,
+    noise_samples: Annotated[int | None, typer.Option(
+        min=1, help="Noisy copies of each action per step on one image encoding (default: the preset's).")] = None,
     device: Annotated[str | None, typer.Option(help="cpu, cuda or cuda:N (default: cuda when available).")] = None,
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
@@ -46,6 +48,8 @@ def train_command(
         overrides["encoder"] = encoder
     if encoder_weights is not None:
         overrides["encoder_weights"] = str(encoder_weights)
+    if noise_samples is not None:
+        overrides["noise_samples"] = noise_samples
     try:
         cfg = TrainConfig(
             preset=preset, action_repr=action_repr, batch_size=batch_size, lr=lr, warmup_steps=warmup_steps,
