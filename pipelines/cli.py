@@ -17,8 +17,10 @@ def run(
     scene: Annotated[str | None, typer.Argument(help="Scene folder name under $UMI_DATA/sessions/.")] = None,
     all_scenes: Annotated[bool, typer.Option("--all", help="Every complete scene.")] = False,
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", help="Also print Dagster's own log.")] = False,
 ) -> None:
-    """Materialize every per-scene asset of SCENE through Dagster, then rebuild the catalog."""
+    """Materialize every per-scene asset of SCENE through Dagster, then rebuild the catalog; prints a line per
+    stage and per video."""
     import os
 
     from umi_ops.catalog import format_table, query
@@ -46,7 +48,7 @@ def run(
     failed = 0
     for s in scenes:
         typer.echo(f"materializing {s} ...", err=True)
-        res = materialize_scene(s, instance)
+        res = materialize_scene(s, instance, say=lambda line: typer.echo(line, err=True), verbose=verbose)
         failed += not res.success
         status = "ok" if res.success else f"FAILED ({', '.join(res.failed_steps)})"
         checks = f"; failed checks: {', '.join(res.failed_checks)}" if res.failed_checks else ""

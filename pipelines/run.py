@@ -1,10 +1,16 @@
 """Materialize scenes through Dagster from Python or the CLI: the same jobs the UI and the sensor run."""
 
 import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from dagster import DagsterInstance
+from dagster._core.utils import make_new_run_id
 
 from pipelines.partitions import scenes_partitions
 
@@ -29,16 +35,88 @@ def instance_for(root: Path) -> DagsterInstance:
     return DagsterInstance.get()
 
 
-def materialize_scene(scene: str, instance: DagsterInstance) -> SceneRun:
-    """Register ``scene`` as a partition if needed, run ``scene_job`` for it, then ``catalog_job``."""
+Say = Callable[[str], None]
+#: run config that keeps Dagster's own console log quiet (its events still go to the instance's event log)
+QUIET: dict[str, Any] = {"loggers": {"console": {"config": {"log_level": "CRITICAL"}}}}
+
+
+def progress_line(label: str, entry: Any, started: dict[str, float]) -> str | None:
+    """One line for a run's event log entry: a step starting, finishing (with its time) or failing, or an asset's
+    own info/warning message (its per-video progress); None for the rest of Dagster's events."""
+    step = entry.step_key or "run"
+    ev = entry.dagster_event
+    if ev is None:
+        if entry.level < 20 or not entry.user_message:  # below logging.INFO
+            return None
+        msg = str(entry.user_message)
+        msg = msg[len(label) + 2:] if msg.startswith(f"{label}: ") else msg
+        return f"{label} | {step}: {msg}"
+    kind = ev.event_type_value
+    if kind == "STEP_START":
+        started[step] = entry.timestamp
+        return f"{label} | {step}: started"
+    if kind == "STEP_SUCCESS":
+        return f"{label} | {step}: done in {entry.timestamp - started.get(step, entry.timestamp):.0f} s"
+    if kind == "STEP_FAILURE":
+        err = getattr(ev.event_specific_data, "error", None)
+        why = str(err.message).strip().splitlines()[0] if err is not None and err.message else "failed"
+        return f"{label} | {step}: FAILED: {why}"
+    return None
+
+
+@contextmanager
+def watching(instance: DagsterInstance, run_id: str, label: str, say: Say | None,
+             every_s: float = 0.5) -> Iterator[None]:
+    """While the body runs ``run_id``, print its progress lines (:func:`progress_line`) as they land in the
+    instance's event log (from a thread; the run itself stays on the calling thread)."""
+    if say is None:
+        yield
+        return
+    stop = threading.Event()
+    seen, started = 0, {}
+
+    def drain() -> None:
+        nonlocal seen
+        logs = instance.all_logs(run_id)
+        for entry in logs[seen:]:
+            line = progress_line(label, entry, started)
+            if line is not None:
+                say(line)
+        seen = len(logs)
+
+    def loop() -> None:
+        while not stop.wait(every_s):
+            drain()
+
+    t = threading.Thread(target=loop, name=f"progress-{label}", daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        t.join()
+        drain()
+
+
+def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = None,
+                      verbose: bool = False) -> SceneRun:
+    """Register ``scene`` as a partition if needed, run ``scene_job`` for it, then ``catalog_job``. ``say``
+    gets a line per stage and per video as the run goes; Dagster's own log reaches the console only with
+    ``verbose`` (it is always in the run's event log, in the UI)."""
     from pipelines.definitions import defs
 
     name = scenes_partitions.name or "scenes"
     if scene not in instance.get_dynamic_partitions(name):
         instance.add_dynamic_partitions(name, [scene])
-    result = defs.resolve_job_def("scene_job").execute_in_process(
-        instance=instance, partition_key=scene, raise_on_error=False
-    )
+    run_id = make_new_run_id()
+    t0 = time.perf_counter()
+    with watching(instance, run_id, scene, say):
+        result = defs.resolve_job_def("scene_job").execute_in_process(
+            instance=instance, partition_key=scene, raise_on_error=False, run_id=run_id,
+            run_config=None if verbose else QUIET,
+        )
+    if say is not None:
+        say(f"{scene} | scene_job {'done' if result.success else 'FAILED'} in {time.perf_counter() - t0:.0f} s")
     failed = [e.step_key or "?" for e in result.all_events if e.is_step_failure]
     checks = [
         e.asset_check_evaluation_data.check_name
@@ -47,7 +125,10 @@ def materialize_scene(scene: str, instance: DagsterInstance) -> SceneRun:
     ]
     run = SceneRun(scene, result.success, result.run_id, failed, checks)
     if result.success:
-        cat = defs.resolve_job_def("catalog_job").execute_in_process(instance=instance, raise_on_error=False)
+        cat_id = make_new_run_id()
+        with watching(instance, cat_id, "catalog", say):
+            cat = defs.resolve_job_def("catalog_job").execute_in_process(
+                instance=instance, raise_on_error=False, run_id=cat_id, run_config=None if verbose else QUIET)
         run.success = cat.success
         run.failed_steps += [e.step_key or "?" for e in cat.all_events if e.is_step_failure]
     return run

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pyarrow as pa
+import pytest
 from typer.testing import CliRunner
 
 from umi_ops.artifacts import write_artifact
@@ -36,3 +37,28 @@ def test_catalog_views_union_scenes(tmp_path: Path) -> None:
 def test_sql_without_catalog_says_so(tmp_path: Path) -> None:
     r = CliRunner().invoke(app, ["sql", "SELECT 1", "--data-root", str(tmp_path)])
     assert r.exit_code != 0 and "no catalog yet" in r.output
+
+
+def test_catalog_job_progress_lines_and_a_quiet_console(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """A real Dagster run watched through its event log: start and finish lines per step with the asset's own
+    message, while Dagster's console logger stays quiet (QUIET) unless asked to be verbose."""
+    from pipelines.definitions import defs
+    from pipelines.run import QUIET, instance_for, make_new_run_id, watching
+
+    root = tmp_path / "umi_data"
+    write_artifact(root, "video_timestamps", "a", {"videos": pa.table({"scene": ["a"], "role": ["demo"]})})
+    monkeypatch.setenv("UMI_DATA", str(root))
+    monkeypatch.setenv("DAGSTER_HOME", str(tmp_path / "dagster_home"))
+    instance = instance_for(root)
+    lines: list[str] = []
+    run_id = make_new_run_id()
+    with watching(instance, run_id, "catalog", lines.append, every_s=0.05):
+        res = defs.resolve_job_def("catalog_job").execute_in_process(instance=instance, run_id=run_id,
+                                                                     run_config=QUIET)
+    assert res.success
+    assert lines[0] == "catalog | episode_catalog: started"
+    assert any(ln.startswith("catalog | episode_catalog: catalog ") and "videos" in ln for ln in lines)
+    assert lines[-1].startswith("catalog | episode_catalog: done in ")
+    captured = capsys.readouterr()
+    assert "STEP_START" not in captured.out + captured.err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import re
 import shutil
 from pathlib import Path
 
@@ -50,6 +51,12 @@ def test_umi_run_scene_then_sql(fault_root: Path) -> None:
     r = runner.invoke(app, ["run", "first"])
     assert r.exit_code == 0, r.output
     assert "first: ok" in r.output
+    # progress as people read it: a line per stage and per video, none of Dagster's own log lines
+    for stage in ("video_timestamps", "tag_detections", "scene_map", "localized_trajectories", "filtered_episodes"):
+        assert f"first | {stage}: started" in r.output and re.search(rf"first \| {stage}: done in \d+ s", r.output)
+    assert re.search(r"first \| localized_trajectories: localized \S+ \(1/3 videos\)", r.output), r.output
+    assert "first | scene_job done in" in r.output and "catalog | episode_catalog: done in" in r.output
+    assert "STEP_START" not in r.output and "RUN_SUCCESS" not in r.output
     _, rows = query(data_root, "SELECT role, count(*) FROM videos GROUP BY role ORDER BY role")
     assert rows == [("demo", 3), ("gripper_calibration", 1), ("mapping", 1)]
     _, n_imu = query(data_root, "SELECT count(*) FROM imu")
