@@ -253,6 +253,7 @@ _FR3_A = (10.0,) * 7
 
 
 @cache
+@cache  # compiling the model takes about a second; every simulated episode asks
 def _model_limits(name: str, joints: tuple[str, ...]) -> tuple[tuple[float, ...], tuple[float, ...]]:
     model = _LOADERS[name]().compile()
     lo = tuple(float(model.joint(j).range[0]) for j in joints)

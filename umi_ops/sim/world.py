@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -27,16 +28,33 @@ FloatArray = NDArray[np.float64]
 PARKED = se3.translation(0.0, 0.0, -3.0)  # below the floor, out of every view
 
 
+_SCENES: dict[tuple[Any, ...], tuple[str, dict[str, bytes]]] = {}
+_SCENES_KEPT = 2
+
+
+def _scene(task: Task, n_grippers: int, tags: TagConfig, gripper: GripperModel, seed: int, face_size: int
+           ) -> tuple[str, dict[str, bytes]]:
+    """:func:`build_scene_xml` of these arguments, the last few kept: its procedural textures take seconds, and
+    an evaluation builds the same room (same seed) for every episode. The scene is a pure function of them."""
+    clear = bool(getattr(task, "clear_far_edge", False))
+    key = (type(task).__qualname__, task.name, n_grippers, repr(tags), repr(gripper), seed, face_size, clear)
+    hit = _SCENES.pop(key, None)
+    if hit is None:
+        hit = build_scene_xml(n_grippers=n_grippers, gripper_model=gripper, tags=tags, objects=task.objects_xml,
+                              seed=seed, offscreen_size=face_size, clear_far_edge=clear)
+    _SCENES[key] = hit  # most recent last
+    while len(_SCENES) > _SCENES_KEPT:
+        _SCENES.pop(next(iter(_SCENES)))
+    return hit
+
+
 class VirtualWorld:
     def __init__(
         self, task: Task, n_grippers: int, tags: TagConfig, gripper: GripperModel, seed: int, face_size: int,
         extend: Callable[[mujoco.MjSpec], None] | None = None,
     ) -> None:
         """``extend``, if given, edits the scene's :class:`mujoco.MjSpec` before it compiles (e.g. adds robot arms)."""
-        xml, assets = build_scene_xml(
-            n_grippers=n_grippers, gripper_model=gripper, tags=tags, objects=task.objects_xml, seed=seed,
-            offscreen_size=face_size, clear_far_edge=bool(getattr(task, "clear_far_edge", False)),
-        )
+        xml, assets = _scene(task, n_grippers, tags, gripper, seed, face_size)
         self.xml = xml
         if extend is None:
             self.model = mujoco.MjModel.from_xml_string(xml, assets)
@@ -69,7 +87,8 @@ class VirtualWorld:
         mujoco.mj_forward(self.model, self.data)
 
     def set_gripper(self, i: int, T_world_cam: FloatArray, width: float) -> None:
-        q = Rotation.from_matrix(T_world_cam[:3, :3]).as_quat(scalar_first=True)
+        q = np.empty(4)  # MuJoCo's own conversion: called every physics tick of a deployment, scipy's is 10x slower
+        mujoco.mju_mat2Quat(q, np.ascontiguousarray(T_world_cam[:3, :3], dtype=np.float64).reshape(9))
         self.data.mocap_pos[self._mocap[i]] = T_world_cam[:3, 3]
         self.data.mocap_quat[self._mocap[i]] = q
         for side, mid in zip((-1, 1), self._fingers[i], strict=True):
