@@ -286,9 +286,12 @@ class SimArm:
         # settle where the controller's own IK (with its null-space pull) comes to rest at this pose, so that the
         # arm does not start an episode by sliding along its null space (a redundant arm would move its TCP on
         # the way, under its joint velocity and acceleration limits)
-        for _ in range(2000):
+        for _ in range(2000):  # as long as the pose stays reached (the pull can lead into a limit it cannot hold)
             self.q = q
             q_next = self._solve_ik(T)
+            self._set_q(self._ik, q_next)
+            if float(np.linalg.norm(self._tcp(self._ik)[:3, 3] - T[:3, 3])) > tol:
+                break
             done = float(np.max(np.abs(q_next - q))) < 1e-7
             q = q_next
             if done:
@@ -358,9 +361,11 @@ class SimArm:
             err = np.concatenate([T_target[:3, 3] - d.site_xpos[self._site], R @ dq_local])
             mujoco.mj_jacSite(m, d, jacp, jacr, self._site)
             J_all = np.vstack([jacp[:, self._dofadr], jacr[:, self._dofadr]])  # (6, n)
-            # Joint clamping: a joint the step would push past its limit is held there and the step solved again
-            # with the others, so the pose is still reached (a clipped step would leave the error in place, and on
-            # a redundant arm the null-space pull would settle at a limit some centimetres off the target).
+            # Joint clamping: a joint already at a limit that the step pushes further out is held there and the
+            # step solved again with the others, so the pose is still reached (clipping its share of the step
+            # leaves the error in place, and on a redundant arm the null-space pull then settles at the limit
+            # centimetres off the target). Joints inside their range are clipped as before.
+            at_lo, at_hi = q <= self._q_min + 1e-9, q >= self._q_max - 1e-9
             locked = np.zeros(n, dtype=bool)
             for _ in range(n):
                 free = ~locked
@@ -371,12 +376,11 @@ class SimArm:
                 if free.sum() > 6 and cfg.nullspace_gain > 0:
                     N = np.eye(int(free.sum())) - J.T @ np.linalg.solve(JJt, J)
                     dq[free] += N @ (cfg.nullspace_gain * (self._q_rest - q)[free])
-                q_new = q + dq
-                over = free & ((q_new < self._q_min) | (q_new > self._q_max))
-                if not over.any():
+                out = free & ((at_lo & (dq < 0)) | (at_hi & (dq > 0)))
+                if not out.any():
                     break
-                locked |= over
-            q = np.clip(q_new, self._q_min, self._q_max)
+                locked |= out
+            q = np.clip(q + dq, self._q_min, self._q_max)
         return q
 
     def _tick(self) -> None:
