@@ -99,7 +99,7 @@ class SimArmConfig:
     gripper_init: float = 0.08
     ik_damping: float = 1e-4
     ik_iters: int = 2
-    nullspace_gain: float = 0.05  # redundant arms: pull towards q0 in the Jacobian's null space, per tick
+    nullspace_gain: float = 0.05  # redundant arms: pull towards the start configuration in the null space, per tick
     history_s: float = 2.0
     truth_log_s: float = 120.0
     gripper: UmiGripperModel = field(default_factory=UmiGripperModel)
@@ -172,6 +172,7 @@ class SimArm:
         if self._q_rest.shape != (spec.n_joints,):
             raise ValueError(f"q0 must have {spec.n_joints} joints for {cfg.robot}, got {self._q_rest.shape}")
         self.q = self._q_rest.copy()
+        self._q_posture = self._q_rest.copy()  # where a redundant arm's null space is pulled (teleport: its start)
         self.v = np.zeros(spec.n_joints)
         self._q_des_prev = self.q.copy()
         self.width = float(cfg.gripper_init)
@@ -262,6 +263,7 @@ class SimArm:
         position error (m); raises ValueError if above 1 mm."""
         self._require()
         T = np.asarray(T_world_tcp, dtype=np.float64)
+        self._q_posture = self._q_rest.copy()
         best: tuple[float, FloatArray] | None = None
         for seed in (self._q_rest, *(np.array(s, dtype=np.float64) for s in self.spec.ik_seeds)):
             q = seed.copy()
@@ -283,19 +285,11 @@ class SimArm:
         q_near = q - 2 * np.pi * turns
         ok = (q_near >= self._q_min) & (q_near <= self._q_max)
         q = np.where(ok, q_near, q)
-        # settle where the controller's own IK (with its null-space pull) comes to rest at this pose, so that the
-        # arm does not start an episode by sliding along its null space (a redundant arm would move its TCP on
-        # the way, under its joint velocity and acceleration limits)
-        for _ in range(2000):  # as long as the pose stays reached (the pull can lead into a limit it cannot hold)
-            self.q = q
-            q_next = self._solve_ik(T)
-            self._set_q(self._ik, q_next)
-            if float(np.linalg.norm(self._tcp(self._ik)[:3, 3] - T[:3, 3])) > tol:
-                break
-            done = float(np.max(np.abs(q_next - q))) < 1e-7
-            q = q_next
-            if done:
-                break
+        # from here on the null space is pulled towards this start configuration, not towards home: the arm stays on
+        # the IK branch it starts on, as the feasibility check's posture task keeps it, and does not begin an
+        # episode by sliding along its null space (at a start pose near the base the pull towards home drove the
+        # FR3's elbow into its limit and the TCP 36 mm off within half a second)
+        self._q_posture = q.copy()
         self.q, self.v, self._q_des_prev = q.copy(), np.zeros_like(q), q.copy()
         self._set_q(self.data, self.q)
         err = float(np.linalg.norm(self._tcp(self.data)[:3, 3] - T[:3, 3]))
@@ -360,26 +354,12 @@ class SimArm:
             mujoco.mju_subQuat(dq_local, q_target, q_site)  # rotation from the site to the target, site frame
             err = np.concatenate([T_target[:3, 3] - d.site_xpos[self._site], R @ dq_local])
             mujoco.mj_jacSite(m, d, jacp, jacr, self._site)
-            J_all = np.vstack([jacp[:, self._dofadr], jacr[:, self._dofadr]])  # (6, n)
-            # Joint clamping: a joint already at a limit that the step pushes further out is held there and the
-            # step solved again with the others, so the pose is still reached (clipping its share of the step
-            # leaves the error in place, and on a redundant arm the null-space pull then settles at the limit
-            # centimetres off the target). Joints inside their range are clipped as before.
-            at_lo, at_hi = q <= self._q_min + 1e-9, q >= self._q_max - 1e-9
-            locked = np.zeros(n, dtype=bool)
-            for _ in range(n):
-                free = ~locked
-                J = J_all[:, free]
-                JJt = J @ J.T + cfg.ik_damping * np.eye(6)
-                dq = np.zeros(n)
-                dq[free] = J.T @ np.linalg.solve(JJt, err)
-                if free.sum() > 6 and cfg.nullspace_gain > 0:
-                    N = np.eye(int(free.sum())) - J.T @ np.linalg.solve(JJt, J)
-                    dq[free] += N @ (cfg.nullspace_gain * (self._q_rest - q)[free])
-                out = free & ((at_lo & (dq < 0)) | (at_hi & (dq > 0)))
-                if not out.any():
-                    break
-                locked |= out
+            J = np.vstack([jacp[:, self._dofadr], jacr[:, self._dofadr]])  # (6, n)
+            JJt = J @ J.T + cfg.ik_damping * np.eye(6)
+            dq = J.T @ np.linalg.solve(JJt, err)
+            if n > 6 and cfg.nullspace_gain > 0:
+                N = np.eye(n) - J.T @ np.linalg.solve(JJt, J)
+                dq += N @ (cfg.nullspace_gain * (self._q_posture - q))
             q = np.clip(q + dq, self._q_min, self._q_max)
         return q
 

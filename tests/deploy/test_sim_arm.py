@@ -120,8 +120,8 @@ def test_camera_frames_arrive_late_in_order_without_capture_time() -> None:
 @pytest.mark.parametrize("robot", ["ur5e", "franka"])
 def test_teleported_arm_holds_its_pose(robot: str) -> None:
     """Put at a start pose close to the base (a recorded demo's; the FR3's elbow near its limit there), the arm
-    stays put: teleport settles where the controller's IK rests, and IK holds a joint at its limit instead of
-    clipping its step (which left the FR3 sliding 36 mm along its null space in half a second)."""
+    stays put: its null space is pulled towards its start configuration, not towards home (which drove the FR3's
+    elbow into its limit and the TCP 36 mm off within half a second)."""
     T = np.array([[0.985201, 0.082795, -0.150078, 0.057214],
                   [0.168512, -0.627992, 0.759757, -0.131261],
                   [-0.031344, -0.773803, -0.63265, 0.248591],
