@@ -185,25 +185,25 @@ def test_bad_files_are_rows_and_checks_report(data_root: Path) -> None:
     # No mapping video: the scene check says so, and so do the map and the localization.
     assert set(run.failed_checks) == {"scene_is_usable", "map_reprojection_error", "map_gravity_angle", "frames_kept"}
     _, loc = query(data_root, "SELECT file_name, status, reason FROM localization WHERE scene = 'bad'")
-    assert loc == [("COPY_OF_DEMO.MP4", "failed", loc[0][2])] and "no usable mapping video" in str(loc[0][2])
+    assert loc == [("GH010003.MP4", "failed", loc[0][2])] and "no usable mapping video" in str(loc[0][2])
     _, rows = query(data_root, "SELECT file_name, status, error FROM videos WHERE scene = 'bad' ORDER BY file_name")
     got = {f: (s, e) for f, s, e in rows}
-    # Same bytes under two names: the later name is the duplicate and names the original.
-    assert got["COPY_OF_DEMO.MP4"] == ("ok", None)
-    assert got["GH010003.MP4"][0] == "duplicate" and "COPY_OF_DEMO.MP4" in got["GH010003.MP4"][1]
+    # Same bytes under two names: the copy is the duplicate and names the camera's own file, the original.
+    assert got["GH010003.MP4"] == ("ok", None)
+    assert got["COPY_OF_DEMO.MP4"][0] == "duplicate" and "GH010003.MP4" in got["COPY_OF_DEMO.MP4"][1]
     assert got["EMPTY.MP4"][0] == "error" and "EMPTY.MP4" in got["EMPTY.MP4"][1]
     assert got["NOTES.MP4"][0] == "error" and "NOTES.MP4" in got["NOTES.MP4"][1]
     assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in raw.iterdir()} == before
     # No map, so no usable frame: the demo is a rejected episode that says so; no dataset can be built.
     _, eps = query(data_root, "SELECT video_ids, valid, reject_kind, reject_reason FROM episodes WHERE scene = 'bad'")
-    assert [(e[1], e[2]) for e in eps] == [(False, "no_usable_frames")] and "COPY_OF_DEMO" in str(eps[0][0])
+    assert [(e[1], e[2]) for e in eps] == [(False, "no_usable_frames")] and "GH010003" in str(eps[0][0])
     d = CliRunner().invoke(app, ["dataset", "--scene", "bad"])
     assert d.exit_code == 1 and "no valid episode matches the selection" in d.output
     # umi doctor: every problem of the scene with its reason and a remedy; a clean scene has none.
     doc = CliRunner().invoke(app, ["doctor", "bad"])
     assert doc.exit_code == 1, doc.output
-    for want in ("[videos] EMPTY.MP4", "[videos] NOTES.MP4", "[videos] GH010003.MP4", "delete one copy",
-                 "no usable mapping video", "[map] bad", "[episodes] bad:COPY_OF_DEMO-0", "what to do:"):
+    for want in ("[videos] EMPTY.MP4", "[videos] NOTES.MP4", "[videos] COPY_OF_DEMO.MP4", "delete one copy",
+                 "no usable mapping video", "[map] bad", "[episodes] bad:GH010003-0", "what to do:"):
         assert want in doc.output, (want, doc.output)
     assert "[videos] GH010002.MP4" not in doc.output  # the calibration video is fine
 
