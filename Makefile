@@ -61,7 +61,7 @@ policy: setup
 	@test -f $(RECIPE_DATASET)/dataset_info.json || \
 	  $(BIN)/umi dataset --scene $(RECIPE_SCENE) --name $(RECIPE_SCENE) --image-size 128
 	OMP_NUM_THREADS=2 $(BIN)/umi train --dataset $(RECIPE_DATASET) --out $(RECIPE_CKPT) --preset cpu \
-	  --max-steps $(RECIPE_STEPS) --batch-size 32 --lr 3e-4 --warmup-steps 200 --val-every 1000 \
+	  --max-steps $(RECIPE_STEPS) --batch-size 32 --lr 1e-3 --noise-samples 4 --warmup-steps 200 --val-every 1000 \
 	  --checkpoint-every 100 --val-fraction 0.1 --snapshot-every 1000
 	@for r in ur5e franka; do test -f $(UMI_DATA)/calibration/latency_$$r.json || $(BIN)/umi calibrate-latency --robot $$r; done
 	@for r in ur5e franka; do \

@@ -38,9 +38,9 @@ OUT = Path(__file__).parent / "out" / "learning_curve"
 
 def recipe_config(steps: int, snapshot_every: int, demos: int, seed: int) -> TrainConfig:
     """The training settings of ``make policy`` (the Makefile's ``umi train`` line)."""
-    return TrainConfig(preset="cpu", max_steps=steps, batch_size=32, lr=3e-4, warmup_steps=200, val_every=snapshot_every,
+    return TrainConfig(preset="cpu", max_steps=steps, batch_size=32, lr=1e-3, warmup_steps=200, val_every=snapshot_every,
                        checkpoint_every=100, val_fraction=0.1, snapshot_every=snapshot_every, seed=seed,
-                       train_episodes_limit=demos or None)
+                       train_episodes_limit=demos or None, policy_overrides={"noise_samples": 4})
 
 
 def evaluate(ckpt: Path, robot: str, episodes: int, seed: int, root: Path | None) -> dict[str, Any]:
