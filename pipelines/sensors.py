@@ -9,8 +9,11 @@ import os
 import time
 
 from dagster import (
+    AssetKey,
+    AssetRecordsFilter,
     AssetSelection,
     AutomationConditionSensorDefinition,
+    DagsterInstance,
     DagsterRunStatus,
     DefaultSensorStatus,
     RunRequest,
@@ -20,10 +23,29 @@ from dagster import (
     sensor,
 )
 
+from pipelines.assets.ingest import FOLDER_SIGNATURE
 from pipelines.jobs import catalog_job, scene_job
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
 from umi_ops.scenes import DEFAULT_SETTLE_S, is_complete, list_scenes, look
+
+#: The first and the last asset of ``scene_job``: a scene counts as processed when the last was materialized
+#: after the first, whose metadata holds the folder signature it read.
+FIRST_SCENE_ASSET, LAST_SCENE_ASSET = AssetKey("raw_videos"), AssetKey("filtered_episodes")
+
+
+def processed_signature(instance: DagsterInstance, scene: str) -> str | None:
+    """The folder signature of the scene's last complete ``scene_job`` materialization, whoever ran it (the
+    sensor, ``umi run``, the UI); None when the scene was never processed to its end."""
+    def latest(key: AssetKey):  # type: ignore[no-untyped-def]
+        recs = instance.fetch_materializations(AssetRecordsFilter(asset_key=key, asset_partitions=[scene]), limit=1)
+        return recs.records[0] if recs.records else None
+
+    first, last = latest(FIRST_SCENE_ASSET), latest(LAST_SCENE_ASSET)
+    if first is None or last is None or last.storage_id < first.storage_id or first.asset_materialization is None:
+        return None
+    value = first.asset_materialization.metadata.get(FOLDER_SIGNATURE)
+    return str(value.value) if value is not None and value.value else None
 
 
 @sensor(job=scene_job, minimum_interval_seconds=30, default_status=DefaultSensorStatus.RUNNING)
@@ -48,7 +70,12 @@ def scene_folder_sensor(context: SensorEvaluationContext, umi: UmiData) -> Senso
             continue
         if scene not in known:
             new_parts.append(scene)
-        if cursor[scene].get("requested") != seen.signature:
+        if cursor[scene].get("requested") == seen.signature:
+            continue
+        if processed_signature(context.instance, scene) == seen.signature:
+            cursor[scene]["requested"] = seen.signature
+            context.log.info(f"{scene}: already processed with these files (by umi run or an earlier run)")
+        else:
             runs.append(RunRequest(run_key=f"{scene}:{seen.signature}", partition_key=scene))
             cursor[scene]["requested"] = seen.signature
             context.log.info(f"{scene}: complete ({why}), run requested")

@@ -1,10 +1,10 @@
 """``filtered_episodes``: per scene, episodes and steps, and kinematic feasibility per robot model."""
 
 import pyarrow as pa
-from dagster import AssetExecutionContext, Config, MetadataValue, Output, asset
+from dagster import AssetExecutionContext, Config, Output, asset
 from pydantic import Field
 
-from pipelines.metadata import markdown_counts, table_metadata
+from pipelines.metadata import markdown_counts, picture, rows_table, table_metadata
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
 
@@ -49,7 +49,7 @@ def filtered_episodes(
     facts = [("episodes", str(len(eps))), ("valid", str(len(valid))),
              ("valid seconds", f"{sum(e['duration_s'] for e in valid):.1f}")]
     facts += [(f"feasible for {r}", str(sum(bool(e[f"feasible_{r}"]) for e in valid))) for r in cfg.robots]
-    picture = episodes_picture(scene, out, localized_trajectories["trajectories"],
+    picture_path = episodes_picture(scene, out, localized_trajectories["trajectories"],
                                umi.path / "artifacts" / "pictures" / f"{scene}_episodes.png")
     return Output(out, metadata={
         **table_metadata("episodes", out["episodes"]),
@@ -58,6 +58,13 @@ def filtered_episodes(
         "dagster/row_count": out["episodes"].num_rows,
         "valid_episodes": len(valid),
         "summary": markdown_counts(f"scene {scene}: episodes", facts, ("fact", "value")),
-        "picture": MetadataValue.path(str(picture)),
-        "preview": MetadataValue.md(f"![episodes]({picture.as_uri()})"),
+        "scene": scene,
+        "episodes": rows_table([{
+            "episode_id": e["episode_id"], "valid": bool(e["valid"]), "seconds": round(float(e["duration_s"]), 2),
+            "steps": int(e["n_steps"]),
+            **{f"feasible_{r}": bool(e.get(f"feasible_{r}")) for r in cfg.robots},
+            "reason": e["reject_reason"] or "; ".join(
+                f"{r}: {e[f'infeasible_reason_{r}']}" for r in cfg.robots if e.get(f"infeasible_reason_{r}")),
+        } for e in eps]),
+        **picture("preview", picture_path, umi.path),
     })

@@ -6,6 +6,7 @@ from dagster import AssetExecutionContext, Config, Failure, MaterializeResult, M
 from pydantic import Field
 
 from pipelines.assets.training import trained_checkpoint
+from pipelines.metadata import picture, rows_table
 from pipelines.resources import UmiData
 
 
@@ -50,6 +51,10 @@ def policy_evaluation(context: AssetExecutionContext, config: EvaluationConfig, 
     return MaterializeResult(metadata={
         "path": MetadataValue.path(str(out)), "episodes": len(rows), **rates,
         "success_table": MetadataValue.md("```\n" + table + "\n```"),
-        "joint_velocity": MetadataValue.md("\n".join(f"![{r}]({(out / f'joint_velocity_{r}.png').as_uri()})"
-                                                     for r in config.robots)),
+        "episodes_table": rows_table([{
+            "robot": r["robot"], "episode": int(r["episode"]), "success": bool(r["success"]),
+            "latency_matching": bool(r["latency_matching"]), "detail": str(r["detail"]),
+        } for r in rows]),
+        **{k: v for robot in config.robots
+           for k, v in picture(f"joint_velocity_{robot}", out / f"joint_velocity_{robot}.png", root).items()},
     })

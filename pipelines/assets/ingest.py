@@ -9,12 +9,18 @@ from pipelines.metadata import markdown_counts, table_metadata
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
 from umi_ops.ingest.registry import scan_raw_videos
+from umi_ops.scenes import look
+
+#: Metadata key of ``raw_videos``: the scene folder's signature (names, sizes, mtimes) when it was read; the
+#: folder sensor compares it with the folder's now, so a scene ``umi run`` already processed is not re-run.
+FOLDER_SIGNATURE = "folder_signature"
 
 
 @asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io")
 def raw_videos(context: AssetExecutionContext, umi: UmiData) -> Output[pa.Table]:
     """File registry of one scene's raw videos: path, size, sha256, mtime (inputs are read-only)."""
     scene = context.partition_key
+    signature = look(umi.path, scene).signature
     table = scan_raw_videos(umi.scene_dir(scene))
     n_err = sum(e is not None for e in table.column("error").to_pylist())
     context.log.info(f"{scene}: {table.num_rows} video files, {n_err} unreadable")
@@ -23,6 +29,8 @@ def raw_videos(context: AssetExecutionContext, umi: UmiData) -> Output[pa.Table]
         "dagster/row_count": table.num_rows,
         "unreadable": n_err,
         "total_bytes": int(sum(table.column("size_bytes").to_pylist())),
+        "scene": scene,
+        FOLDER_SIGNATURE: signature or "",
     })
 
 

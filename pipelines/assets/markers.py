@@ -3,9 +3,9 @@
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-from dagster import AssetExecutionContext, MetadataValue, Output, asset
+from dagster import AssetExecutionContext, Output, asset
 
-from pipelines.metadata import markdown_counts, table_metadata
+from pipelines.metadata import markdown_counts, picture, table_metadata
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
 
@@ -52,12 +52,12 @@ def gripper_calibration(
                f"{r['min_width']}..{r['max_width']} m" + (f" ({r['reason']})" if r["reason"] else ""))
         (context.log.info if r["status"] == "ok" else context.log.warning)(msg)
     states = out["widths"].column("width_state").to_pylist()
-    picture = scene_marker_picture(umi.path / "artifacts" / "pictures" / f"{scene}_markers.png",
-                                   video_timestamps["videos"], tag_detections, out["widths"],
-                                   title=f"scene {scene}: finger and table tags, demo widths")
+    picture_path = scene_marker_picture(umi.path / "artifacts" / "pictures" / f"{scene}_markers.png",
+                                        video_timestamps["videos"], tag_detections, out["widths"],
+                                        title=f"scene {scene}: finger and table tags, demo widths")
     return Output(out, metadata={
-        "picture": MetadataValue.path(str(picture)),
-        "picture_preview": MetadataValue.md(f"![tags and widths]({picture.as_uri()})"),
+        "scene": scene,
+        **picture("picture_preview", picture_path, umi.path),
         **table_metadata("gripper_calibrations", cals),
         **table_metadata("widths", out["widths"]),
         "dagster/row_count": cals.num_rows,

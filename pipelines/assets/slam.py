@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING
 import pyarrow as pa
 from dagster import AssetExecutionContext, MetadataValue, Output, asset
 
-from pipelines.metadata import markdown_counts, table_metadata
+from pipelines.metadata import markdown_counts, picture, table_metadata
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
 
@@ -98,6 +98,5 @@ def localized_trajectories(
                                    ("tracked", "inertial", "lost")], ("state", "frames")),
     }
     for name, p in pictures.items():
-        meta[f"{name}_picture"] = MetadataValue.path(str(p))
-        meta[f"{name}_preview"] = MetadataValue.md(f"![{name}]({p.as_uri()})")
+        meta.update(picture(f"{name}_preview", p, umi.path))
     return Output(out, metadata=meta)

@@ -7,7 +7,7 @@ from dagster import AssetExecutionContext, Config, Failure, MaterializeResult, M
 from pydantic import Field
 
 from pipelines.assets.dataset import training_dataset
-from pipelines.metadata import markdown_counts
+from pipelines.metadata import markdown_counts, picture
 from pipelines.resources import UmiData
 
 
@@ -48,7 +48,7 @@ def trained_checkpoint(context: AssetExecutionContext, config: TrainingConfig, u
         raise Failure(description=f"training on {ds} failed: {e}") from None
     last = res.val or {}
     spread = {k: last[f"{k}_spread"] for k in ("pos_mm", "rot_deg", "width_mm") if f"{k}_spread" in last}
-    picture = training_picture(Path(umi.path) / "artifacts" / "pictures" / f"checkpoint_{config.name}.png",
+    picture_path = training_picture(Path(umi.path) / "artifacts" / "pictures" / f"checkpoint_{config.name}.png",
                                res.loss_history, res.val_history, spread,
                                title=f"{config.name}: {config.preset}, {config.action_repr}, {res.step} steps")
     rows = [(k, f"{last[k]:.2f}", f"{spread[k]:.2f}" if k in spread else "") for k in ("pos_mm", "rot_deg", "width_mm")
@@ -61,6 +61,5 @@ def trained_checkpoint(context: AssetExecutionContext, config: TrainingConfig, u
         **{f"val/{k}": float(v) for k, v in last.items()},
         "validation": markdown_counts("validation action error vs the demonstrations' spread", rows,
                                       ("error", "policy", "spread")),
-        "loss_curve": MetadataValue.path(str(picture)),
-        "preview": MetadataValue.md(f"![loss]({picture.as_uri()})"),
+        **picture("preview", picture_path, umi.path),
     })

@@ -160,6 +160,39 @@ def test_second_scene_is_incremental_and_reruns_are_identical(data_root: Path) -
     assert _digests(data_root, "first") == before
     _, rows = query(data_root, "SELECT scene, count(*) FROM videos GROUP BY scene ORDER BY scene")
     assert rows == [("first", 3), ("second", 3)]
+    # Pictures are inline in the metadata (the UI shows no file:// image), their paths relative to the root;
+    # checks say their scene.
+    from dagster import AssetCheckKey, AssetKey, AssetRecordsFilter
+
+    rec = instance.fetch_materializations(AssetRecordsFilter(asset_key=AssetKey("localized_trajectories"),
+                                                             asset_partitions=["second"]), limit=1).records[0]
+    meta = rec.asset_materialization.metadata  # type: ignore[union-attr]
+    previews = {k: v.value for k, v in meta.items() if k.endswith("_preview")}
+    assert previews and all(str(v).startswith("![") and "data:image/png;base64," in str(v) for v in previews.values())
+    assert not any("file://" in str(v.value) for v in meta.values())
+    paths = [str(v.value) for k, v in meta.items() if k.endswith("_path")]
+    assert paths and all(p.startswith("artifacts/pictures/") and (data_root / p).is_file() for p in paths)
+    check = instance.event_log_storage.get_latest_asset_check_execution_by_key(
+        [AssetCheckKey(AssetKey("filtered_episodes"), "demos_accounted_for")])
+    evaluation = next(iter(check.values())).event.dagster_event.event_specific_data  # type: ignore[union-attr]
+    assert evaluation.metadata["scene"].value == "first" and evaluation.passed
+    # The folder sensor (what `dagster dev` starts) knows what `umi run` did: no run for either scene ...
+    from dagster import build_sensor_context
+
+    from pipelines.resources import UmiData
+    from pipelines.sensors import scene_folder_sensor
+    from umi_ops.scenes import MARKER
+
+    for scene in ("first", "second"):
+        (data_root / "sessions" / scene / MARKER).touch()
+    ctx = build_sensor_context(instance=instance, resources={"umi": UmiData(root=str(data_root))})
+    tick = scene_folder_sensor(ctx)
+    assert tick.run_requests == []
+    # ... until a scene's files change.
+    extra = data_root / "sessions" / "second" / "raw_videos" / "GX010099.MP4"
+    shutil.copy(next((data_root / "sessions" / "second" / "raw_videos").glob("*.MP4")), extra)
+    ctx = build_sensor_context(instance=instance, cursor=tick.cursor, resources={"umi": UmiData(root=str(data_root))})
+    assert [r.partition_key for r in scene_folder_sensor(ctx).run_requests] == ["second"]
 
 
 def test_umi_run_unknown_scene(data_root: Path) -> None:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Annotated
@@ -37,6 +38,10 @@ def train_command(
                                                 "OUT/snapshots/step_<N>/ (0: none; for learning curves).")] = 0,
     noise_samples: Annotated[int | None, typer.Option(
         min=1, help="Noisy copies of each action per step on one image encoding (default: the preset's).")] = None,
+    policy_override: Annotated[list[str] | None, typer.Option(
+        "--policy-override", metavar="FIELD=JSON",
+        help='A model field over the preset\'s, e.g. unet_channels="[64,128,256]" or crop_ratio=1.0 (repeatable).',
+    )] = None,
     device: Annotated[str | None, typer.Option(help="cpu, cuda or cuda:N (default: cuda when available).")] = None,
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
@@ -44,6 +49,15 @@ def train_command(
     from umi_ops.policy.train import TrainConfig, train
 
     overrides: dict[str, object] = {}
+    for item in policy_override or []:
+        field_name, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError("expected FIELD=JSON")
+            overrides[field_name.strip()] = json.loads(value)
+        except ValueError as e:
+            typer.echo(f"error: --policy-override {item!r}: {e}", err=True)
+            raise typer.Exit(2) from None
     if encoder is not None:
         overrides["encoder"] = encoder
     if encoder_weights is not None:
