@@ -4,12 +4,15 @@ Dagster is imported only when such a command runs, so ``umi synth`` and ``umi sq
 """
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from umi_ops.artifacts import data_root
 from umi_ops.cli import app
+
+if TYPE_CHECKING:
+    from umi_ops.policy.train import TrainResult
 
 
 @app.command("run")
@@ -128,8 +131,18 @@ def evaluate(
     typer.echo(f"results, videos and joint-velocity plots in {out} (run {res.run_id})")
 
 
+def _record_checkpoint(res: "TrainResult", picture: Path) -> None:
+    from pipelines.assets.training import record_trained_checkpoint
+
+    if record_trained_checkpoint(res, picture, data_root()):
+        typer.echo(f"recorded in Dagster as a materialization of trained_checkpoint ({res.out_dir.name})")
+
+
 def _register() -> None:
     from deploy.cli import calibrate_latency_command, deploy_command, replay_command
+    from umi_ops.policy.cli import AFTER_TRAIN
+
+    AFTER_TRAIN.append(_record_checkpoint)
 
     app.command("calibrate-latency")(calibrate_latency_command)
     app.command("deploy")(deploy_command)

@@ -2,13 +2,17 @@
 training is a deliberate act (the UI's Materialize button, or ``umi train`` outside Dagster)."""
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from dagster import AssetExecutionContext, Config, Failure, MaterializeResult, MetadataValue, asset
 from pydantic import Field
 
 from pipelines.assets.dataset import training_dataset
-from pipelines.metadata import markdown_counts, picture
+from pipelines.metadata import markdown_counts, picture, relative_path
 from pipelines.resources import UmiData
+
+if TYPE_CHECKING:
+    from umi_ops.policy.train import TrainResult
 
 
 class TrainingConfig(Config):  # type: ignore[misc]
@@ -46,20 +50,47 @@ def trained_checkpoint(context: AssetExecutionContext, config: TrainingConfig, u
         res = train(ds, out, cfg, progress=False, on_step=on_step)
     except (ValueError, FileNotFoundError) as e:
         raise Failure(description=f"training on {ds} failed: {e}") from None
-    last = res.val or {}
-    spread = {k: last[f"{k}_spread"] for k in ("pos_mm", "rot_deg", "width_mm") if f"{k}_spread" in last}
+    spread = _spread(res)
     picture_path = training_picture(Path(umi.path) / "artifacts" / "pictures" / f"checkpoint_{config.name}.png",
-                               res.loss_history, res.val_history, spread,
-                               title=f"{config.name}: {config.preset}, {config.action_repr}, {res.step} steps")
+                                    res.loss_history, res.val_history, spread,
+                                    title=f"{config.name}: {config.preset}, {config.action_repr}, {res.step} steps")
+    return MaterializeResult(metadata=checkpoint_metadata(res, picture_path, Path(umi.path)))
+
+
+def _spread(res: "TrainResult") -> dict[str, float]:
+    last = res.val or {}
+    return {k: last[f"{k}_spread"] for k in ("pos_mm", "rot_deg", "width_mm") if f"{k}_spread" in last}
+
+
+def checkpoint_metadata(res: "TrainResult", picture_path: Path, root: Path) -> dict[str, Any]:
+    """What the UI shows of a checkpoint: where it is, steps, speed, the validation figures, the loss curve."""
+    last, spread = res.val or {}, _spread(res)
     rows = [(k, f"{last[k]:.2f}", f"{spread[k]:.2f}" if k in spread else "") for k in ("pos_mm", "rot_deg", "width_mm")
             if k in last]
-    return MaterializeResult(metadata={
-        "path": MetadataValue.path(str(out)),
+    return {
+        "name": res.out_dir.name,
+        "path": MetadataValue.path(relative_path(res.out_dir, root)),
         "step": res.step, "resumed_from": res.resumed_from if res.resumed_from is not None else -1,
         "samples_per_s": res.samples_per_s, "train_episodes": res.n_train_episodes, "val_episodes": res.n_val_episodes,
         "final_loss": float(res.final_loss),
         **{f"val/{k}": float(v) for k, v in last.items()},
         "validation": markdown_counts("validation action error vs the demonstrations' spread", rows,
                                       ("error", "policy", "spread")),
-        **picture("preview", picture_path, umi.path),
-    })
+        **picture("preview", picture_path, root),
+    }
+
+
+def record_trained_checkpoint(res: "TrainResult", picture_path: Path, root: Path) -> bool:
+    """Record a checkpoint trained outside a Dagster run (``umi train``, ``make demo``) as a materialization of
+    ``trained_checkpoint`` with the asset's own metadata, so the UI shows it and its loss curve. Only for a
+    checkpoint under ``$UMI_DATA/checkpoints/`` (the asset's place); False otherwise."""
+    from dagster import AssetMaterialization
+
+    from pipelines.run import instance_for
+
+    if res.out_dir.resolve().parent != (Path(root) / "checkpoints").resolve():
+        return False
+    instance_for(root).report_runless_asset_event(AssetMaterialization(
+        asset_key=trained_checkpoint.key, description=f"trained by umi train into checkpoints/{res.out_dir.name}",
+        metadata=checkpoint_metadata(res, picture_path, Path(root))))
+    return True

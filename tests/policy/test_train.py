@@ -261,3 +261,33 @@ def test_progress_lines_when_the_output_is_not_a_terminal(single: Path, tmp_path
     assert "(100 %)" in steps[-1] and "ETA 0s" in steps[-1] and "loss " in steps[-1]
     assert any(ln.startswith("step 3: val loss") and "action error" in ln for ln in lines)
     assert "\r" not in out.out + out.err  # no bar redraws in a log
+
+
+def test_umi_train_into_the_data_root_is_a_dagster_materialization(
+        single: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`umi train` (the console command, as `make demo` runs it) records its checkpoint in Dagster as
+    ``trained_checkpoint``, with the loss curve inline; a model field can be overridden from the command line."""
+    from dagster import AssetKey
+    from typer.testing import CliRunner
+
+    from pipelines.cli import app
+    from pipelines.run import instance_for
+
+    root = tmp_path / "umi_data"
+    monkeypatch.setenv("UMI_DATA", str(root))
+    monkeypatch.setenv("DAGSTER_HOME", str(tmp_path / "dagster_home"))
+    args = ["train", "--dataset", str(single), "--out", str(root / "checkpoints" / "mine"), "--max-steps", "2",
+            "--batch-size", "4", "--val-every", "2", "--warmup-steps", "1", "--no-progress",
+            "--policy-override", "unet_channels=[16,32,64]"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "recorded in Dagster as a materialization of trained_checkpoint (mine)" in res.output
+    doc = json.loads((root / "checkpoints" / "mine" / CONFIG_FILE).read_text())
+    assert doc["policy"]["unet_channels"] == [16, 32, 64]
+    mat = instance_for(root).get_latest_materialization_event(AssetKey("trained_checkpoint"))
+    assert mat is not None and mat.asset_materialization is not None
+    meta = mat.asset_materialization.metadata
+    assert meta["name"].value == "mine" and meta["step"].value == 2 and meta["path"].value == "checkpoints/mine"
+    assert "data:image/png;base64," in str(meta["preview"].value)
+    bad = CliRunner().invoke(app, [*args[:5], "--policy-override", "unet_channels"])
+    assert bad.exit_code == 2 and "expected FIELD=JSON" in bad.output

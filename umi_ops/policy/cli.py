@@ -5,12 +5,20 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-__all__ = ["train_command"]
+if TYPE_CHECKING:
+    from umi_ops.policy.train import TrainResult
+
+__all__ = ["AFTER_TRAIN", "train_command"]
+
+#: Called on rank 0 after a finished ``umi train`` with the result and the loss-curve picture (the pipeline layer
+#: adds one that records the checkpoint in Dagster; this layer does not know Dagster).
+AFTER_TRAIN: list[Callable[[TrainResult, Path], None]] = []
 
 
 def train_command(
@@ -93,3 +101,5 @@ def train_command(
                    f"{v['pos_mm']:.1f} mm, {v['rot_deg']:.2f} deg, width {v['width_mm']:.1f} mm "
                    f"(executed {v['pos_mm_exec']:.1f} mm, {v['rot_deg_exec']:.2f} deg; the demonstrations' spread "
                    f"about their mean action: {v['pos_mm_spread']:.1f} mm, {v['rot_deg_spread']:.2f} deg)")
+    for hook in AFTER_TRAIN:
+        hook(res, picture)
