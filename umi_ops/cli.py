@@ -58,6 +58,26 @@ def doctor(
     raise typer.Exit(1)
 
 
+@app.command("view")
+def view(
+    episode_id: Annotated[str, typer.Argument(help="Episode id, as in `umi sql \"SELECT episode_id FROM episodes\"`.")],
+    out: Annotated[Path | None, typer.Option(help="HTML file (default $UMI_DATA/artifacts/views/<id>.html).")] = None,
+    root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+) -> None:
+    """Write one episode as a self-contained HTML page (wrist frames, TCP path in the map in 3D, gripper width,
+    verdict and reasons) that opens in any browser, offline."""
+    import duckdb
+
+    from umi_ops.episodes.view import episode_view
+
+    try:
+        path = episode_view(data_root(root), episode_id, out)
+    except (FileNotFoundError, ValueError, duckdb.Error) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"{episode_id}: {path} ({path.stat().st_size / 1e6:.1f} MB; open it in a browser)")
+
+
 @app.command("scenes")
 def scenes(
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,

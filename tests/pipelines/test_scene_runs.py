@@ -65,6 +65,16 @@ def test_umi_run_scene_then_sql(fault_root: Path) -> None:
     _, cal = query(data_root, "SELECT gripper_id, status, reason FROM gripper_calibrations")
     assert len(cal) == 1 and cal[0][0] == 0 and (cal[0][1] == "ok" or cal[0][2])
     assert (data_root / "artifacts" / "pictures" / "first_markers.png").stat().st_size > 10_000
+    # umi view: the first episode as one self-contained page, a frame per step, the path and the verdict.
+    _, eps = query(data_root, "SELECT episode_id, n_steps FROM episodes WHERE scene = 'first' AND valid ORDER BY n_steps DESC")
+    assert eps[0][1] > 0
+    page = CliRunner().invoke(app, ["view", str(eps[0][0]), "--out", str(data_root / "view.html")])
+    assert page.exit_code == 0, page.output
+    text = (data_root / "view.html").read_text()
+    assert text.count("data:image/jpeg;base64,") == eps[0][1] and "TCP path in the scene map" in text
+    assert "<script src=" not in text and "verdict" in text  # nothing fetched from the network
+    missing = CliRunner().invoke(app, ["view", "first:NOPE-0"])
+    assert missing.exit_code == 2 and "no episode 'first:NOPE-0'" in missing.output
     s = runner.invoke(app, ["sql", "SELECT role, count(*) AS n FROM videos GROUP BY role ORDER BY role"])
     assert s.exit_code == 0 and "gripper_calibration" in s.output
     sc = runner.invoke(app, ["scenes"])
@@ -195,6 +205,11 @@ def test_second_scene_is_incremental_and_reruns_are_identical(data_root: Path) -
     assert [r.partition_key for r in scene_folder_sensor(ctx).run_requests] == ["second"]
 
 
+def _episode_id(root: Path, scene: str) -> str:
+    _, rows = query(root, f"SELECT episode_id FROM episodes WHERE scene = '{scene}' ORDER BY episode_id LIMIT 1")
+    return str(rows[0][0])
+
+
 def test_umi_run_unknown_scene(data_root: Path) -> None:
     r = CliRunner().invoke(app, ["run", "nope"])
     assert r.exit_code != 0 and "does not exist" in r.output
@@ -230,6 +245,9 @@ def test_bad_files_are_rows_and_checks_report(data_root: Path) -> None:
     # No map, so no usable frame: the demo is a rejected episode that says so; no dataset can be built.
     _, eps = query(data_root, "SELECT video_ids, valid, reject_kind, reject_reason FROM episodes WHERE scene = 'bad'")
     assert [(e[1], e[2]) for e in eps] == [(False, "no_usable_frames")] and "GH010003" in str(eps[0][0])
+    page = CliRunner().invoke(app, ["view", _episode_id(data_root, "bad")])
+    assert page.exit_code == 0, page.output  # a rejected episode still has its page: the verdict and reasons
+    assert "no_usable_frames" in Path(page.output.split(": ", 1)[1].split(" (")[0]).read_text()
     d = CliRunner().invoke(app, ["dataset", "--scene", "bad"])
     assert d.exit_code == 1 and "no valid episode matches the selection" in d.output
     # umi doctor: every problem of the scene with its reason and a remedy; a clean scene has none.
