@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -101,18 +100,10 @@ def deploy_command(
 ) -> None:
     """Run EPISODES seeded episodes of TASK on ROBOT (simulated, or a franky FR3) through the latency-matched
     controller and print the success table."""
-    from deploy.evaluation import (
-        PolicyRunner,
-        RolloutConfig,
-        ScriptedRunner,
-        results_table,
-        run_evaluation,
-        success_table,
-    )
-    from deploy.latency import LatencyCalibration, default_latency_path
-    from deploy.pictures import joint_velocity_plot
+    from tqdm import tqdm
+
+    from deploy.evaluation import evaluate_policy, success_table
     from deploy.tasks import DEPLOY_TASKS
-    from umi_ops.artifacts import write_table_atomic
     from umi_ops.kinematics.robots import ROBOT_NAMES
 
     backend = "sim"
@@ -125,12 +116,6 @@ def deploy_command(
     if task not in DEPLOY_TASKS:
         typer.echo(f"error: unknown task {task!r}; known: {', '.join(sorted(DEPLOY_TASKS))}", err=True)
         raise typer.Exit(2)
-    lat_path = latency or default_latency_path("franky" if backend != "sim" else robot, root)
-    if not lat_path.exists():
-        typer.echo(f"error: no latency file {lat_path}: measure the arm first with "
-                   f"`umi calibrate-latency --robot {robot if backend == 'sim' else backend}` (or give --latency "
-                   "FILE)", err=True)
-        raise typer.Exit(2)
     move = None
     if base_move:
         try:
@@ -139,34 +124,10 @@ def deploy_command(
             typer.echo(f"error: --base-move wants T,DX,DY (three numbers), got {base_move!r}", err=True)
             raise typer.Exit(2) from None
         move = (tm, dx, dy)
-    cal = LatencyCalibration.read(lat_path)
-    n_arms = DEPLOY_TASKS[task].n_arms
-    if policy == "scripted":
-        runner: PolicyRunner = ScriptedRunner()
-    else:
-        from deploy.learned import LearnedRunner
-
-        if not Path(policy).is_dir():
-            typer.echo(f"error: --policy {policy!r} is neither 'scripted' nor a checkpoint directory", err=True)
-            raise typer.Exit(2)
-        runner = LearnedRunner(policy)
-    if backend != "sim" and (n_arms != 1 or move is not None):
-        typer.echo(f"error: {backend} runs one-arm tasks without --base-move (the arm is bolted down)", err=True)
-        raise typer.Exit(2)
-    cfg = RolloutConfig(task=task, robot=robot, latency_matching=not no_latency_matching, speed=speed,
-                        steps_per_inference=steps_per_inference, inference_s=inference_s, base_move=move, seed=seed,
-                        backend=backend)
-    try:
-        runner.steps_for(cfg)
-    except ValueError as e:
-        typer.echo(f"error: --steps-per-inference: {e}", err=True)
-        raise typer.Exit(2) from None
-    from tqdm import tqdm
-
     bar = tqdm(total=episodes, desc=f"{task} on {robot if backend == 'sim' else backend}", unit="episode")
     ok = 0
 
-    def progress(e: int, row: dict[str, object]) -> None:
+    def progress(_robot: str, e: int, row: dict[str, object]) -> None:
         nonlocal ok
         ok += bool(row["success"])
         bar.update(1)
@@ -175,22 +136,26 @@ def deploy_command(
             tqdm.write(f"episode {e}: failed: {row['detail']}" + (f" (stopped: {row['stop_reason']})"
                                                                   if row["stop_reason"] else ""))
 
-    with contextlib.ExitStack() as stack:
-        if backend != "sim":
-            from deploy.franky_server import franky_session
+    try:
+        with contextlib.ExitStack() as stack:
+            if backend != "sim":
+                from deploy.franky_server import franky_session
 
-            cfg = replace(cfg, backend=stack.enter_context(franky_session(backend, start_sim, task)))
-        results = run_evaluation(cfg, episodes, [cal] * n_arms, runner, out=out, videos=videos, progress=progress)
+                backend = stack.enter_context(franky_session(backend, start_sim, task))
+            results = evaluate_policy(policy, [robot], task, episodes, out, root=root,
+                                      latency_matching=not no_latency_matching, speed=speed, seed=seed, videos=videos,
+                                      progress=progress, steps_per_inference=steps_per_inference,
+                                      inference_s=inference_s, base_move=move, backend=backend, latency_file=latency,
+                                      log_fn=tqdm.write)
+    except (ValueError, FileNotFoundError) as e:
+        bar.close()
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
     bar.close()
-    rows = [r.row for r in results]
-    typer.echo(success_table(rows))
+    typer.echo(success_table([r.row for r in results]))
     if out is not None:
-        path = write_table_atomic(results_table(rows), Path(out) / "results.parquet")
-        lm = "latency matching" if cfg.latency_matching else "no latency matching"
-        plot = joint_velocity_plot([(f"{task}, {robot}, {lm}, episode 0", results[0].t, results[0].qd,
-                                     results[0].qd_max)], Path(out) / "joint_velocity.png")
-        typer.echo(f"wrote {path}, {plot}" + (f" and {min(videos, episodes)} video(s) under {Path(out) / 'videos'}"
-                                              if videos else ""))
+        typer.echo(f"wrote {Path(out) / 'results.parquet'}, {Path(out) / f'joint_velocity_{robot}.png'}"
+                   + (f" and {min(videos, episodes)} video(s) under {Path(out) / 'videos'}" if videos else ""))
 
 
 def replay_command(

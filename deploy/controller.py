@@ -1,4 +1,4 @@
-"""The latency-matched controller of DESIGN.md section 7 (UMI's inference-time latency matching).
+"""The latency-matched controller of docs/DESIGN.md section 7 (UMI's inference-time latency matching).
 
 One cycle: :meth:`LatencyMatchedController.get_obs` assembles an :class:`Observation` in which every stream
 carries its capture time (receive time minus its measured latency from the latency file), proprioception
@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from deploy.arm import Arm, ArmState, Camera, CameraFrame, FloatArray
 from deploy.latency import LatencyCalibration
 from deploy.trajectory import interp_pose
+from umi_ops.config import GripperGeometry
 from umi_ops.policy.representation import ActionRepr, actions_to_poses
 
 log = logging.getLogger(__name__)
@@ -58,7 +59,7 @@ class SafetyConfig:
     workspace_hi: tuple[float, float, float] = (0.8, 0.8, 0.8)
     max_tcp_speed: float = 1.0
     max_rot_speed: float = 3.0
-    max_width: float = 0.08
+    max_width: float = GripperGeometry.max_width
     stale_camera_s: float = 0.5
     stale_state_s: float = 0.1
     min_tcp_distance: float = 0.12  # two arms: chunks that bring the TCPs closer than this are rejected

@@ -400,7 +400,9 @@ def latency_for(robot: str, root: str | Path | None = None, calibrate_missing: b
     if path.exists():
         return LatencyCalibration.read(path)
     if not calibrate_missing:
-        raise FileNotFoundError(f"{path}: no latency file; run `umi calibrate-latency --robot {robot}`")
+        which = "franky:HOST" if robot == "franky" else robot
+        raise FileNotFoundError(f"{path}: no latency file; measure the arm first with `umi calibrate-latency --robot "
+                                f"{which}`")
     arm = SimArm(SimArmConfig(robot=robot), SimLatencies())
     arm.connect()
     try:
@@ -413,34 +415,64 @@ def latency_for(robot: str, root: str | Path | None = None, calibrate_missing: b
     return cal
 
 
-def evaluate_policy(policy: str, robots: list[str], task: str, episodes: int, out: Path,
+def policy_runner(policy: str) -> PolicyRunner:
+    """The runner of ``policy``: "scripted", or a checkpoint directory (``umi train``)."""
+    if policy == "scripted":
+        return ScriptedRunner()
+    if not Path(policy).is_dir():
+        raise ValueError(f"policy {policy!r} is neither 'scripted' nor a checkpoint directory")
+    from deploy.learned import LearnedRunner
+
+    return LearnedRunner(policy)
+
+
+def evaluate_policy(policy: str, robots: list[str], task: str, episodes: int, out: Path | None,
                     root: str | Path | None = None, latency_matching: bool = True, speed: float | None = None,
                     seed: int = 0, videos: int = 1,
-                    progress: Callable[[str, int, dict[str, Any]], None] | None = None) -> list[EpisodeResult]:
-    """``episodes`` episodes of ``task`` per robot with one policy ("scripted" or a checkpoint directory); writes
-    ``out/results.parquet``, the videos and ``out/joint_velocity_<robot>.png``."""
+                    progress: Callable[[str, int, dict[str, Any]], None] | None = None, *,
+                    steps_per_inference: int | None = None, inference_s: float = 0.0,
+                    base_move: tuple[float, float, float] | None = None, backend: str = "sim",
+                    latency_file: Path | None = None, log_fn: Callable[[str], None] = log.info) -> list[EpisodeResult]:
+    """``episodes`` episodes of ``task`` per robot with one policy ("scripted" or a checkpoint directory): what
+    ``umi deploy`` and the ``policy_evaluation`` asset (``umi evaluate``) both run. With ``out``, writes
+    ``out/results.parquet``, the first ``videos`` rollout videos and ``out/joint_velocity_<robot>.png``.
+
+    Latencies: ``latency_file`` when given (missing: FileNotFoundError), else the robot's file in the data root; a
+    simulated arm without one is measured first (:func:`latency_for`, announced through ``log_fn``), a franky arm
+    must have been measured (``umi calibrate-latency --robot franky:HOST``). Bad settings (an unknown task, more
+    steps per inference than the policy predicts) raise ValueError before any episode runs."""
     from deploy.pictures import joint_velocity_plot
     from umi_ops.artifacts import write_table_atomic
 
-    if policy == "scripted":
-        runner: PolicyRunner = ScriptedRunner()
-    else:
-        from deploy.learned import LearnedRunner
-
-        runner = LearnedRunner(policy)
+    runner = policy_runner(policy)
     n_arms = get_deploy_task(task).n_arms
+    if backend != "sim" and (n_arms != 1 or base_move is not None):
+        raise ValueError(f"{backend} runs one-arm tasks without a base move (the arm is bolted down)")
+    configs = [RolloutConfig(task=task, robot=robot, policy=policy, latency_matching=latency_matching, speed=speed,
+                             steps_per_inference=steps_per_inference, inference_s=inference_s, base_move=base_move,
+                             seed=seed, backend=backend) for robot in robots]
+    for cfg in configs:
+        runner.steps_for(cfg)
     results: list[EpisodeResult] = []
-    for robot in robots:
-        cal = latency_for(robot, root)
-        cfg = RolloutConfig(task=task, robot=robot, policy=policy, latency_matching=latency_matching, speed=speed,
-                            seed=seed)
-        def each(e: int, row: dict[str, Any], robot: str = robot) -> None:
+    for cfg in configs:
+        if latency_file is not None:
+            if not Path(latency_file).exists():
+                raise FileNotFoundError(f"{latency_file}: no such latency file")
+            cal = LatencyCalibration.read(Path(latency_file))
+        else:
+            sim = backend == "sim"
+            cal = latency_for(cfg.robot if sim else "franky", root, calibrate_missing=sim, log_fn=log_fn)
+
+        def each(e: int, row: dict[str, Any], robot: str = cfg.robot) -> None:
             if progress is not None:
                 progress(robot, e, row)
 
         res = run_evaluation(cfg, episodes, [cal] * n_arms, runner, out=out, videos=videos, progress=each)
-        joint_velocity_plot([(f"{task}, {robot}, {runner.name}, episode 0", res[0].t, res[0].qd, res[0].qd_max)],
-                            Path(out) / f"joint_velocity_{robot}.png")
+        if out is not None and res:
+            lm = "latency matching" if latency_matching else "no latency matching"
+            joint_velocity_plot([(f"{task}, {cfg.robot}, {runner.name}, {lm}, episode 0", res[0].t, res[0].qd,
+                                  res[0].qd_max)], Path(out) / f"joint_velocity_{cfg.robot}.png")
         results += res
-    write_table_atomic(results_table([r.row for r in results]), Path(out) / "results.parquet")
+    if out is not None:
+        write_table_atomic(results_table([r.row for r in results]), Path(out) / "results.parquet")
     return results

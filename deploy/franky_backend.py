@@ -45,6 +45,7 @@ from scipy.spatial.transform import Rotation
 from deploy.arm import ArmState, CameraFrame, FloatArray, schedule_poses, schedule_widths
 from deploy.trajectory import PoseTrajectory, ScalarTrajectory
 from umi_ops import se3
+from umi_ops.config import GripperGeometry
 from umi_ops.kinematics.feasibility import RobotPlacement
 from umi_ops.kinematics.robots import ToolMount, robot_spec
 
@@ -111,7 +112,7 @@ class FrankyArmConfig:
     posture_stiffness: float = 10.0  # Nm/rad, nullspace pull towards RobotSpec.home; 0: off
     setup_dynamics: float = 0.15
     gripper_speed: float = 0.05
-    gripper_max_width: float = 0.08
+    gripper_max_width: float = GripperGeometry.max_width
     gripper_deadband: float = 0.001
     proprio_s: float = 0.001  # libfranka's state period: the age of the newest state, given
     history_s: float = 2.0

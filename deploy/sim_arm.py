@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from deploy.arm import ArmState, CameraFrame, FloatArray, schedule_poses, schedule_widths
 from deploy.trajectory import PoseTrajectory, ScalarTrajectory
 from umi_ops import se3
+from umi_ops.config import GripperGeometry
 from umi_ops.kinematics.feasibility import RobotPlacement, default_placement
 from umi_ops.kinematics.robots import TCP_SITE, UmiGripperModel, build_model, robot_spec
 
@@ -95,8 +96,8 @@ class SimArmConfig:
     velocity_fraction: float = 1.0
     acceleration_fraction: float = 1.0
     gripper_speed: float = 0.4
-    gripper_max_width: float = 0.08
-    gripper_init: float = 0.08
+    gripper_max_width: float = GripperGeometry.max_width
+    gripper_init: float = GripperGeometry.max_width
     ik_damping: float = 1e-4
     ik_iters: int = 2
     nullspace_gain: float = 0.05  # redundant arms: pull towards the start configuration in the null space, per tick

@@ -68,9 +68,11 @@ def dataset(
     name: Annotated[str, typer.Option(help="Dataset folder under $UMI_DATA/artifacts/training_dataset/.")] = "default",
     scene: Annotated[list[str] | None, typer.Option("--scene", help="A scene to include (repeat; default all).")] = None,
     where: Annotated[str, typer.Option(help="SQL condition on the episodes view, e.g. 'feasible_ur5e'.")] = "",
-    image_size: Annotated[int, typer.Option(help="Square image size for the policy.")] = 224,
-    mirror_swap: Annotated[bool, typer.Option("--mirror-swap/--no-mirror-swap",
-                                              help="UMI's digital mirror reflection.")] = False,
+    image_size: Annotated[int | None, typer.Option(help="Square image size for the policy (default: the "
+                                                       "training_dataset asset's).")] = None,
+    mirror_swap: Annotated[bool | None, typer.Option("--mirror-swap/--no-mirror-swap",
+                                                     help="UMI's digital mirror reflection (default: the "
+                                                          "asset's).")] = None,
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
 ) -> None:
     """Build the training dataset (UMI zarr replay buffer + LeRobot v3) from the catalog's valid episodes."""
@@ -84,8 +86,7 @@ def dataset(
         raise typer.Exit(2)
     from pipelines.run import instance_for, materialize_dataset
 
-    cfg = {"name": name, "scenes": list(scene or []), "where": where, "image_size": image_size,
-           "mirror_swap": mirror_swap}
+    cfg = _given(name=name, scenes=list(scene or []), where=where, image_size=image_size, mirror_swap=mirror_swap)
     res = materialize_dataset(instance_for(r), cfg)
     if not res.success:
         typer.echo(f"dataset FAILED: {'; '.join(res.failed_steps)} (run {res.run_id})", err=True)
@@ -100,13 +101,15 @@ def dataset(
 def evaluate(
     checkpoint: Annotated[str, typer.Option(help="Checkpoint folder under $UMI_DATA/checkpoints/, or 'scripted'.")]
     = "default",
-    task: Annotated[str, typer.Option(help="cup_arrangement, dynamic_toss or box_lift (two arms).")]
-    = "cup_arrangement",
+    task: Annotated[str | None, typer.Option(help="cup_arrangement, dynamic_toss or box_lift (two arms; default: "
+                                                  "the asset's).")] = None,
     robot: Annotated[list[str] | None, typer.Option("--robot", help="A simulated arm (repeat; default ur5e and "
                                                     "franka).")] = None,
-    episodes: Annotated[int, typer.Option(min=1, help="Seeded episodes per robot.")] = 5,
+    episodes: Annotated[int | None, typer.Option(min=1, help="Seeded episodes per robot (default: the "
+                                                 "policy_evaluation asset's).")] = None,
     no_latency_matching: Annotated[bool, typer.Option("--no-latency-matching", help="The ablation.")] = False,
-    seed: Annotated[int, typer.Option(help="Seed of the episodes' initial states.")] = 0,
+    seed: Annotated[int | None, typer.Option(help="Seed of the episodes' initial states (default: the asset's).")]
+    = None,
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
 ) -> None:
     """Materialize policy_evaluation through Dagster: the checkpoint on every robot, then the success table."""
@@ -116,8 +119,8 @@ def evaluate(
     os.environ["UMI_DATA"] = str(r.resolve())
     from pipelines.run import instance_for, materialize_asset_job
 
-    cfg = {"checkpoint": checkpoint, "task": task, "robots": list(robot or ["ur5e", "franka"]), "episodes": episodes,
-           "latency_matching": not no_latency_matching, "seed": seed}
+    cfg = _given(checkpoint=checkpoint, task=task, robots=list(robot) if robot else None, episodes=episodes,
+                 latency_matching=False if no_latency_matching else None, seed=seed)
     res = materialize_asset_job(instance_for(r), "evaluation_job", "policy_evaluation", cfg)
     if not res.success:
         typer.echo(f"evaluation FAILED: {'; '.join(res.failed_steps)} (run {res.run_id})", err=True)
@@ -129,6 +132,11 @@ def evaluate(
     out = r / "artifacts" / "policy_evaluation" / checkpoint
     typer.echo(success_table(pq.read_table(out / "results.parquet").to_pylist()))
     typer.echo(f"results, videos and joint-velocity plots in {out} (run {res.run_id})")
+
+
+def _given(**options: object) -> dict[str, object]:
+    """The options given on the command line (None: not given, the asset config's default applies)."""
+    return {k: v for k, v in options.items() if v is not None}
 
 
 def _record_checkpoint(res: "TrainResult", picture: Path) -> None:

@@ -87,3 +87,21 @@ def fault_session(tmp_path_factory: pytest.TempPathFactory):
     root = tmp_path_factory.mktemp("umi_data_faults")
     return synthesize(tiny_config(root, scene="faults", width=320, height=240, mapping_s=6.0, workers=2, demos=3,
                                   reach_out_demos=(1,), unusable_s=2.5, unusable_demos=(2,)))
+
+
+# The fast lane (`make test-fast`): what renders a virtual session or runs the pipeline end to end is marked here,
+# from the fixtures a test uses and the module it is in, so no test has to remember to mark itself.
+RENDERING_FIXTURES = frozenset({"tiny_session", "tiny_bimanual", "slam_session", "fault_session", "marker_session"})
+RENDERING_MODULES = frozenset({"test_render.py", "test_synth.py", "test_synth_cli.py", "test_synth_unusable.py",
+                               "test_synth_dynamic_toss.py"})
+E2E_MODULES = frozenset({"test_scene_runs.py", "test_faults.py", "test_hostile_scenes.py", "test_closed_loop.py",
+                         "test_ddp.py", "test_franky.py", "test_workspace_loads_with_the_dagster_cli"})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        module = item.path.name
+        if RENDERING_FIXTURES & set(getattr(item, "fixturenames", ())) or module in RENDERING_MODULES:
+            item.add_marker(pytest.mark.render)
+        if module in E2E_MODULES or item.name in E2E_MODULES:
+            item.add_marker(pytest.mark.e2e)

@@ -14,17 +14,24 @@ from dagster import (
 from pydantic import Field
 
 from pipelines.assets.catalog import episode_catalog
+from pipelines.defaults import library_default
 from pipelines.metadata import markdown_counts
 from pipelines.resources import UmiData
 
+_BUILD = "umi_ops.datasets.config:DatasetConfig"
+
 
 class DatasetConfig(Config):  # type: ignore[misc]
+    """The asset's settings; the build's default to :class:`umi_ops.datasets.DatasetConfig`'s."""
+
     name: str = Field("default", description="Folder under $UMI_DATA/artifacts/training_dataset/.")
     scenes: list[str] = Field([], description="Scenes to take episodes from (empty: every scene).")
     where: str = Field("", description="Extra SQL condition on the catalog's episodes view, e.g. 'feasible_ur5e'.")
-    image_size: int = Field(224, description="Square policy image size (raw fisheye, no undistortion).")
-    mirror_swap: bool = Field(False, description="UMI's digital mirror reflection of the side-mirror regions.")
-    task: str = Field("", description="Task text stored with the episodes (default: the scenes' own, from each "
+    image_size: int = Field(default_factory=library_default(_BUILD, "image_width"),
+                            description="Square policy image size (raw fisheye, no undistortion).")
+    mirror_swap: bool = Field(default_factory=library_default(_BUILD, "mirror_swap"),
+                              description="UMI's digital mirror reflection of the side-mirror regions.")
+    task: str | None = Field(None, description="Task text stored with the episodes (default: the scenes' own, from each "
                                       "scene's manifest.yaml or virtual task; else the scene names).")
 
 

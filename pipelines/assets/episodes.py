@@ -4,17 +4,32 @@ import pyarrow as pa
 from dagster import AssetExecutionContext, Config, Output, asset
 from pydantic import Field
 
+from pipelines.defaults import library_default
 from pipelines.metadata import markdown_counts, picture, rows_table, table_metadata
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
 
+_CUT, _FILTER, _FEASIBILITY = ("umi_ops.episodes.cut:EpisodeConfig", "umi_ops.episodes.stage:FilterConfig",
+                                "umi_ops.kinematics.feasibility:FeasibilityConfig")
+
 
 class EpisodesConfig(Config):  # type: ignore[misc]
-    freq_hz: float = Field(10.0, description="Step rate of the episodes (UMI: 10-20 Hz).")
-    min_duration_s: float = Field(1.0, description="Shorter pieces are rejected.")
-    max_gap_s: float = Field(0.1, description="Unusable stretches longer than this split an episode.")
-    robots: list[str] = Field(["ur5e", "franka"], description="Robot models to check feasibility for.")
-    speed: float = Field(1.0, description="Execution speed as a fraction of the demo's (robots.yaml may set it).")
+    """The asset's settings; defaults are the library's (:class:`~umi_ops.episodes.cut.EpisodeConfig`,
+    :class:`~umi_ops.episodes.stage.FilterConfig`, :class:`~umi_ops.kinematics.FeasibilityConfig`)."""
+
+    freq_hz: float = Field(default_factory=library_default(_CUT, "freq_hz"),
+                           description="Step rate of the episodes (UMI: 10-20 Hz).")
+    min_duration_s: float = Field(default_factory=library_default(_CUT, "min_duration_s"),
+                                  description="Shorter pieces are rejected.")
+    max_gap_s: float = Field(default_factory=library_default(_CUT, "max_gap_s"),
+                             description="Unusable stretches longer than this split an episode.")
+    max_width_gap_s: float = Field(default_factory=library_default(_CUT, "max_width_gap_s"),
+                                   description="Gripper widths unknown for at most this long between two measured "
+                                               "ones are interpolated; longer gaps make the frames unusable.")
+    robots: list[str] = Field(default_factory=library_default(_FILTER, "robots"),
+                              description="Robot models to check feasibility for.")
+    speed: float = Field(default_factory=library_default(_FEASIBILITY, "speed"),
+                         description="Execution speed as a fraction of the demo's (robots.yaml may set it).")
 
 
 @asset(partitions_def=scenes_partitions, group_name="episodes", io_manager_key="parquet_io")
@@ -31,7 +46,8 @@ def filtered_episodes(
 
     scene = context.partition_key
     cfg = FilterConfig(
-        cut=EpisodeConfig(freq_hz=config.freq_hz, min_duration_s=config.min_duration_s, max_gap_s=config.max_gap_s),
+        cut=EpisodeConfig(freq_hz=config.freq_hz, min_duration_s=config.min_duration_s, max_gap_s=config.max_gap_s,
+                          max_width_gap_s=config.max_width_gap_s),
         robots=tuple(config.robots), feasibility=FeasibilityConfig(speed=config.speed))
     out = filter_scene(scene, umi.scene_dir(scene), video_timestamps["videos"], localized_trajectories["trajectories"],
                        gripper_calibration["widths"], cfg,

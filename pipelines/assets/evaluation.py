@@ -6,18 +6,27 @@ from dagster import AssetExecutionContext, Config, Failure, MaterializeResult, M
 from pydantic import Field
 
 from pipelines.assets.training import trained_checkpoint
+from pipelines.defaults import library_default
 from pipelines.metadata import picture, rows_table
 from pipelines.resources import UmiData
 
+_ROLLOUT = "deploy.evaluation:RolloutConfig"
+
 
 class EvaluationConfig(Config):  # type: ignore[misc]
+    """The asset's settings; the rollout's default to :class:`deploy.evaluation.RolloutConfig`'s."""
+
     checkpoint: str = Field("default", description="Checkpoint folder under $UMI_DATA/checkpoints/ ('scripted': "
                                                    "the scripted policy instead).")
-    task: str = Field("cup_arrangement", description="cup_arrangement, dynamic_toss or box_lift (two arms).")
-    robots: list[str] = Field(["ur5e", "franka"], description="Simulated arms to deploy on, the same checkpoint.")
+    task: str = Field(default_factory=library_default(_ROLLOUT, "task"),
+                      description="cup_arrangement, dynamic_toss or box_lift (two arms).")
+    robots: list[str] = Field(default_factory=library_default("umi_ops.episodes.stage:FilterConfig", "robots"),
+                              description="Simulated arms to deploy on, the same checkpoint (default: every one).")
     episodes: int = Field(5, description="Seeded episodes per robot.")
-    latency_matching: bool = Field(True, description="False: the ablation without latency matching.")
-    seed: int = Field(0, description="Seed of the episodes' initial states.")
+    latency_matching: bool = Field(default_factory=library_default(_ROLLOUT, "latency_matching"),
+                                   description="False: the ablation without latency matching.")
+    seed: int = Field(default_factory=library_default(_ROLLOUT, "seed"),
+                      description="Seed of the episodes' initial states.")
     videos: int = Field(1, description="Episodes filmed per robot.")
 
 

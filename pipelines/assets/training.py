@@ -10,20 +10,25 @@ from pydantic import Field
 from pipelines.assets.dataset import training_dataset
 from pipelines.metadata import markdown_counts, picture, relative_path
 from pipelines.resources import UmiData
+from umi_ops.policy.config import TrainConfig
 
 if TYPE_CHECKING:
     from umi_ops.policy.train import TrainResult
 
 
 class TrainingConfig(Config):  # type: ignore[misc]
+    """The asset's settings; the training ones default to :class:`~umi_ops.policy.config.TrainConfig`'s."""
+
     dataset: str = Field("default", description="training_dataset folder name to train on.")
     name: str = Field("default", description="Checkpoint folder under $UMI_DATA/checkpoints/.")
-    preset: str = Field("small", description="small, or paper (ResNet-18, U-Net 256/512/1024).")
-    max_steps: int = Field(2000, description="Optimizer steps (a re-run resumes from the last checkpoint).")
-    batch_size: int = Field(64, description="Samples per step (per process under torchrun).")
-    action_repr: str = Field("relative", description="relative (UMI), delta or absolute.")
-    val_fraction: float = Field(0.2, description="Share of the episodes held out for validation.")
-    seed: int = Field(42, description="Seed of the split, initialization and noise.")
+    preset: str = Field(TrainConfig.preset, description="cpu, small, or paper (ResNet-18, U-Net 256/512/1024).")
+    max_steps: int = Field(TrainConfig.max_steps, description="Optimizer steps (a re-run resumes from the last "
+                                                              "checkpoint).")
+    batch_size: int = Field(TrainConfig.batch_size, description="Samples per step (per process under torchrun).")
+    action_repr: str = Field(TrainConfig.action_repr, description="relative (UMI), delta or absolute.")
+    val_fraction: float = Field(TrainConfig.val_fraction, description="Share of the episodes held out for "
+                                                                      "validation.")
+    seed: int = Field(TrainConfig.seed, description="Seed of the split, initialization and noise.")
 
 
 @asset(group_name="training", deps=[training_dataset])
@@ -31,7 +36,7 @@ def trained_checkpoint(context: AssetExecutionContext, config: TrainingConfig, u
     """Train (or resume) a Diffusion Policy on the training dataset; safetensors + JSON config in
     ``$UMI_DATA/checkpoints/<name>/``, a loss-curve picture and the validation figures as metadata."""
     from umi_ops.policy.pictures import training_picture
-    from umi_ops.policy.train import TrainConfig, train
+    from umi_ops.policy.train import train
 
     ds = Path(umi.path) / "artifacts" / "training_dataset" / config.dataset
     if not (ds / "replay_buffer.zarr").exists():

@@ -416,3 +416,33 @@ def test_cli_and_evaluate_policy_use_the_checkpoints_timing(case: Case, tmp_path
         deploy(9)
     assert exc.value.exit_code == 2 and len(calls) == 3
     assert "steps_per_inference 9 must be in 1..8" in capsys.readouterr().err
+
+
+def test_deploy_and_evaluate_treat_a_missing_latency_file_alike(case: Case, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """``umi deploy`` and ``evaluate_policy`` (the policy_evaluation asset, ``umi evaluate``) are one code path: with
+    no latency file in the data root both have the simulated arm measured (latency_for, calibrate_missing); an
+    explicit ``--latency`` that does not exist is an error naming it, and nothing runs."""
+    task = _rollout(case.spec.n_robots).task
+    calls = _capture(monkeypatch)
+    seen: list[tuple[str, Path, bool]] = []
+
+    def measured(robot: str, root: Path, calibrate_missing: bool = True, log_fn: Any = None) -> LatencyCalibration:
+        seen.append((robot, Path(root), calibrate_missing))
+        return calibration()
+
+    monkeypatch.setattr(evaluation, "latency_for", measured)
+
+    def deploy(latency: Path | None) -> None:
+        cli.deploy_command(policy=str(case.checkpoint), robot="ur5e", task=task, episodes=1,
+                           no_latency_matching=False, speed=None, out=None, latency=latency, seed=0, videos=0,
+                           steps_per_inference=None, inference_s=0.0, base_move=None, root=tmp_path, start_sim=False)
+
+    deploy(None)
+    evaluation.evaluate_policy(str(case.checkpoint), ["ur5e"], task, 1, None, root=tmp_path, videos=0)
+    assert seen == [("ur5e", tmp_path, True)] * 2 and len(calls) == 2
+    with pytest.raises(typer.Exit) as exc:
+        deploy(tmp_path / "nope.json")
+    assert exc.value.exit_code == 2 and len(calls) == 2
+    assert "nope.json: no such latency file" in capsys.readouterr().err

@@ -7,7 +7,7 @@ Two arms, each a module-level :class:`RobotSpec` in :data:`ROBOTS` (a new arm is
   see its NOTICE) with its Franka hand removed.
 
 Each arm carries, at its flange, a UMI-style gripper (:func:`add_umi_gripper`): boxes for the
-housing, the GoPro and two soft fingers, and a ``tcp`` site. Frames (DESIGN.md section 4):
+housing, the GoPro and two soft fingers, and a ``tcp`` site. Frames (docs/DESIGN.md section 4):
 
 - base frame: the frame of the arm's MJCF worldbody (z up, through the first joint axis);
 - flange frame: the tool flange, z out of the flange face (UR5e: Menagerie's ``attachment_site``;
@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from umi_ops import se3
+from umi_ops.config import GripperGeometry
 
 FloatArray = NDArray[np.float64]
 
@@ -102,13 +103,13 @@ class UmiGripperModel:
     fully open).
     """
 
-    cam_tcp_translation: tuple[float, float, float] = (0.0, 0.086, 0.2197)  # TCP in the camera frame
+    cam_tcp_translation: tuple[float, float, float] = GripperGeometry.cam_tcp_translation  # TCP in the camera frame
     camera_half: tuple[float, float, float] = (0.0355, 0.0275, 0.017)
     housing_half: tuple[float, float, float] = (0.075, 0.025, 0.03)
     housing_z: float = -0.12  # housing centre along the approach axis
     finger_half: tuple[float, float, float] = (0.008, 0.012, 0.05)
     finger_tip_z: float = 0.005  # fingertips end this far past the TCP
-    finger_opening: float = 0.08  # inner faces of the fingertips (UMI's max width)
+    finger_opening: float = GripperGeometry.max_width  # inner faces of the fingertips (UMI's max width)
     adapter_radius: float = 0.03  # cylinder from the flange to the housing's back
 
     def __post_init__(self) -> None:

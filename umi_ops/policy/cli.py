@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from umi_ops.policy.config import TrainConfig
+
 if TYPE_CHECKING:
     from umi_ops.policy.train import TrainResult
 
@@ -24,26 +26,26 @@ AFTER_TRAIN: list[Callable[[TrainResult, Path], None]] = []
 def train_command(
     dataset: Annotated[Path, typer.Option("--dataset", help="Training dataset folder (with replay_buffer.zarr).")],
     out: Annotated[Path, typer.Option("--out", help="Checkpoint folder; an existing run there is resumed.")],
-    preset: Annotated[str, typer.Option(help="Model size: cpu (2-core CPU recipe, 128x128 images), small, or paper (ResNet-18, U-Net 256/512/1024).")] = "small",
-    max_steps: Annotated[int | None, typer.Option(help="Optimizer steps (default 2000).")] = None,
-    action_repr: Annotated[str, typer.Option(help="Action representation: relative, delta or absolute.")] = "relative",
-    batch_size: Annotated[int, typer.Option(help="Samples per step and process.")] = 64,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate (pretrained encoders train at 0.1x).")] = 3e-4,
-    warmup_steps: Annotated[int, typer.Option(help="Linear warm-up steps before the cosine decay.")] = 500,
-    val_every: Annotated[int, typer.Option(help="Validate on the held-out episodes every N steps.")] = 500,
-    checkpoint_every: Annotated[int, typer.Option(help="Write the checkpoint every N steps.")] = 500,
-    val_fraction: Annotated[float, typer.Option(help="Fraction of the episodes held out for validation.")] = 0.1,
-    action_horizon: Annotated[int, typer.Option(help="Predicted action steps Ta.")] = 16,
-    n_action_steps: Annotated[int, typer.Option(help="Executed action steps of each prediction.")] = 8,
-    obs_horizon: Annotated[int, typer.Option(help="Observation steps To (images and proprioception).")] = 2,
+    preset: Annotated[str, typer.Option(help="Model size: cpu (2-core CPU recipe, 128x128 images), small, or paper (ResNet-18, U-Net 256/512/1024).")] = TrainConfig.preset,
+    max_steps: Annotated[int, typer.Option(help="Optimizer steps.")] = TrainConfig.max_steps,
+    action_repr: Annotated[str, typer.Option(help="Action representation: relative, delta or absolute.")] = TrainConfig.action_repr,
+    batch_size: Annotated[int, typer.Option(help="Samples per step and process.")] = TrainConfig.batch_size,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate (pretrained encoders train at 0.1x).")] = TrainConfig.lr,
+    warmup_steps: Annotated[int, typer.Option(help="Linear warm-up steps before the cosine decay.")] = TrainConfig.warmup_steps,
+    val_every: Annotated[int, typer.Option(help="Validate on the held-out episodes every N steps.")] = TrainConfig.val_every,
+    checkpoint_every: Annotated[int, typer.Option(help="Write the checkpoint every N steps.")] = TrainConfig.checkpoint_every,
+    val_fraction: Annotated[float, typer.Option(help="Fraction of the episodes held out for validation.")] = TrainConfig.val_fraction,
+    action_horizon: Annotated[int, typer.Option(help="Predicted action steps Ta.")] = TrainConfig.action_horizon,
+    n_action_steps: Annotated[int, typer.Option(help="Executed action steps of each prediction.")] = TrainConfig.n_action_steps,
+    obs_horizon: Annotated[int, typer.Option(help="Observation steps To (images and proprioception).")] = TrainConfig.obs_horizon,
     encoder: Annotated[str | None, typer.Option(help="Image encoder: resnet18_gn or clip_vit_b16.")] = None,
     encoder_weights: Annotated[
         Path | None, typer.Option(help="Local .safetensors of pretrained encoder weights (nothing is downloaded).")
     ] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the model, the split, the batches and the noise.")] = 42,
-    num_workers: Annotated[int, typer.Option(help="DataLoader worker processes.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of the model, the split, the batches and the noise.")] = TrainConfig.seed,
+    num_workers: Annotated[int, typer.Option(help="DataLoader worker processes.")] = TrainConfig.num_workers,
     snapshot_every: Annotated[int, typer.Option(help="Also keep the checkpoint of every N-th step in "
-                                                "OUT/snapshots/step_<N>/ (0: none; for learning curves).")] = 0,
+                                                "OUT/snapshots/step_<N>/ (0: none; for learning curves).")] = TrainConfig.snapshot_every,
     noise_samples: Annotated[int | None, typer.Option(
         min=1, help="Noisy copies of each action per step on one image encoding (default: the preset's).")] = None,
     policy_override: Annotated[list[str] | None, typer.Option(
@@ -54,7 +56,7 @@ def train_command(
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
     """Train a Diffusion Policy; writes model.safetensors, config.json and train_state.safetensors to --out."""
-    from umi_ops.policy.train import TrainConfig, train
+    from umi_ops.policy.train import train
 
     overrides: dict[str, object] = {}
     for item in policy_override or []:
@@ -78,7 +80,7 @@ def train_command(
             val_every=val_every, checkpoint_every=checkpoint_every, val_fraction=val_fraction,
             action_horizon=action_horizon, n_action_steps=n_action_steps, obs_horizon=obs_horizon, seed=seed,
             num_workers=num_workers, device=device, policy_overrides=overrides, snapshot_every=snapshot_every,
-            max_steps=max_steps if max_steps is not None else TrainConfig.max_steps,
+            max_steps=max_steps,
         )
         res = train(dataset, out, cfg, progress=progress)
     except (ValueError, FileNotFoundError) as e:

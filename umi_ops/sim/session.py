@@ -1,5 +1,5 @@
 """Synthesize a whole virtual UMI session: the MP4s a person would copy off the cameras,
-plus the ground truth beside them (DESIGN.md sections 3 and 6).
+plus the ground truth beside them (docs/DESIGN.md sections 3 and 6).
 
 Layout written under ``<data_root>/sessions/<scene>/``::
 
@@ -36,7 +36,7 @@ import pyarrow as pa
 from umi_ops import se3
 from umi_ops.artifacts import write_table_atomic, write_text_atomic
 from umi_ops.camera.fisheye import UMI_HERO9_2_7K, FisheyeIntrinsics
-from umi_ops.config import TagConfig, UmiHardware
+from umi_ops.config import GripperGeometry, TagConfig, UmiHardware
 from umi_ops.sim.gripper import GripperModel
 from umi_ops.sim.imu import ImuNoise, simulate_imu
 from umi_ops.sim.motion import (
@@ -240,7 +240,7 @@ def _calibration_motion(cfg: SynthConfig, rng: np.random.Generator) -> DenseTraj
     for _ in range(cfg.calibration_cycles):
         kf.append(Keyframe(p, yaw, pitch, 0.0, 0.0, duration=rng.uniform(0.6, 0.9),  # fully closed
                            hold=rng.uniform(0.1, 0.3)))
-        kf.append(Keyframe(p, yaw, pitch, 0.0, 0.08, duration=rng.uniform(0.6, 0.9),  # fully open
+        kf.append(Keyframe(p, yaw, pitch, 0.0, GripperGeometry.max_width, duration=rng.uniform(0.6, 0.9),  # fully open
                            hold=rng.uniform(0.1, 0.3)))
     kf[-1] = Keyframe(p, yaw, pitch, 0.0, kf[-1].width, duration=kf[-1].duration, hold=0.8)
     return keyframe_motion(kf, rng)
@@ -375,7 +375,7 @@ def blur_subframes(traj: DenseTrajectory, frame_times: np.ndarray, exposure_s: f
 def ground_truth_table(states: list[Any], camera: int, start_time_ns: int, t0: float, fps: float,
                        T_cam_tcp: np.ndarray, object_names: tuple[str, ...],
                        unusable: np.ndarray | None = None) -> pa.Table:
-    """Per-frame ground truth (DESIGN.md section 6) of camera ``camera``'s video; ``unusable``
+    """Per-frame ground truth (docs/DESIGN.md section 6) of camera ``camera``'s video; ``unusable``
     (per-frame bools) adds an ``unusable`` column at the end when given."""
     n = len(states)
     T_cam = np.stack([s.T_world_cam[camera] for s in states]) if n else np.zeros((0, 4, 4))
