@@ -11,7 +11,7 @@ export MUJOCO_GL ?= osmesa
 export UMI_DATA ?= $(CURDIR)/umi_data
 export DAGSTER_HOME ?= $(UMI_DATA)/dagster_home
 
-.PHONY: setup system-packages demo policy test lint clean-data
+.PHONY: setup system-packages demo policy test test-fast lint clean-data check-exports
 
 setup: system-packages $(STAMP)
 
@@ -69,11 +69,41 @@ policy: setup
 	    --episodes $(RECIPE_EPISODES) --seed $(RECIPE_EVAL_SEED) --out $(RECIPE_CKPT)/eval_$$r || exit 1; done
 
 test: setup lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
+
+# The fast lane (under 3 minutes): no rendered virtual session, no end-to-end run, nothing marked slow.
+test-fast: setup
+	$(BIN)/python -m pytest -q -m "not render and not e2e and not slow" --durations=10
 
 lint: setup
 	$(BIN)/ruff check umi_ops pipelines deploy tests benchmarks
 	$(BIN)/mypy
+
+# Optional (README "Use the data elsewhere"): read an export with the real upstream readers, in a separate
+# virtualenv .venv-exports/ (never .venv): LeRobot's LeRobotDataset on lerobot/, and UMI's ReplayBuffer and
+# UmiDataset on replay_buffer.zarr.zip when UMI_SRC points at a checkout of UMI (not on PyPI), else zarr 2's
+# ZipStore alone. lerobot 0.4.4 declares torch<2.11 but its dataset reader runs on this torch, so it goes in
+# with --no-deps beside the packages that reader imports (the versions within its declared ranges); the last
+# line adds what UMI's UmiDataset imports (zarr 2, numcodecs, imagecodecs, scipy, threadpoolctl, tqdm, filelock).
+# Not part of `make test` or CI. Rebuild the environment with `rm -rf .venv-exports`.
+EXPORTS_VENV := .venv-exports
+EXPORTS_STAMP := $(EXPORTS_VENV)/.installed
+EXPORTS_DATASET ?= $(UMI_DATA)/artifacts/training_dataset/default
+EXPORTS_TORCH := torch==2.14.1 torchvision==0.29.1 torchcodec==0.14.0
+EXPORTS_LEROBOT := lerobot==0.4.4
+EXPORTS_PKGS := datasets==4.8.5 huggingface-hub==0.35.3 accelerate==1.16.0 av==15.1.0 packaging==25.0 \
+  numpy==2.4.6 pandas==3.1.2 pyarrow==26.0.1 pillow==13.0.0 fsspec==2026.2.0 \
+  zarr==2.18.7 numcodecs==0.15.2 imagecodecs==2026.3.6 scipy==1.17.1 threadpoolctl==3.8.0 tqdm==4.70.2 filelock==4.7.0
+
+$(EXPORTS_STAMP):
+	@test -x $(EXPORTS_VENV)/bin/python || $(PYTHON) -m venv $(EXPORTS_VENV)
+	$(EXPORTS_VENV)/bin/python -m pip install -q --upgrade pip
+	$(EXPORTS_VENV)/bin/python -m pip install -q $(EXPORTS_TORCH) $(EXPORTS_PKGS)
+	$(EXPORTS_VENV)/bin/python -m pip install -q --no-deps $(EXPORTS_LEROBOT)
+	@touch $(EXPORTS_STAMP)
+
+check-exports: system-packages $(EXPORTS_STAMP)
+	HF_HUB_OFFLINE=1 $(EXPORTS_VENV)/bin/python benchmarks/check_exports.py --dataset $(EXPORTS_DATASET)
 
 clean-data:
 	rm -rf $(UMI_DATA)

@@ -28,6 +28,9 @@ REPO = Path(__file__).resolve().parent.parent
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync"]
 #: asset -> the pictures its page must show (at least this many rendered images)
+LINEAGE_ASSETS = ("raw_videos", "video_timestamps", "tag_detections", "gripper_calibration", "scene_map",
+                  "localized_trajectories", "filtered_episodes", "episode_catalog", "training_dataset",
+                  "trained_checkpoint", "policy_evaluation")
 PAGES = {"localized_trajectories": 1, "filtered_episodes": 1, "trained_checkpoint": 1, "policy_evaluation": 1}
 
 
@@ -83,17 +86,50 @@ def main() -> int:
                 part = f"&partition={scene}" if asset in ("localized_trajectories", "filtered_episodes") else ""
                 page.goto(f"{base}/assets/{asset}?view=events{part}", wait_until="networkidle", timeout=120_000)
                 page.wait_for_timeout(4000)
-                shown = page.evaluate("Array.from(document.images).filter(i => i.src.startsWith('data:image/')"
-                                      " && i.complete && i.naturalWidth > 0).map(i => [i.alt, i.naturalWidth])")
-                broken = page.evaluate("Array.from(document.images).filter(i => i.complete && i.naturalWidth === 0)"
-                                       ".map(i => i.alt || i.src.slice(0, 40))")
+                skip = page.get_by_role("button", name="Skip")  # the first visit's newsletter dialog
+                if skip.count():
+                    skip.first.click()
+                    page.wait_for_timeout(500)
                 never = page.locator("text=Never materialized").count()
                 page.screenshot(path=str(args.out / f"{asset}.png"), full_page=True)
+                # A markdown value is one click away ("[Show Markdown]" opens it in a dialog): open each, count
+                # the pictures that rendered there, screenshot the first.
+                shown, broken = [], []
+                buttons = page.get_by_text("[Show Markdown]", exact=True)
+                for k in range(buttons.count()):
+                    buttons.nth(k).click()
+                    page.wait_for_timeout(1500)
+                    dialog = page.locator("[role=dialog]").last
+                    shown += dialog.evaluate("d => Array.from(d.querySelectorAll('img')).filter(i => "
+                                             "i.src.startsWith('data:image/') && i.complete && i.naturalWidth > 0)"
+                                             ".map(i => [i.alt, i.naturalWidth])")
+                    broken += dialog.evaluate("d => Array.from(d.querySelectorAll('img')).filter(i => i.complete && "
+                                              "i.naturalWidth === 0).map(i => i.alt || i.src.slice(0, 40))")
+                    if k == 0:
+                        page.screenshot(path=str(args.out / f"{asset}_markdown.png"))
+                    page.keyboard.press("Escape")
+                    page.wait_for_timeout(500)
                 report["pages"][asset] = {"pictures": shown, "broken": broken, "never_materialized": never}  # type: ignore[index]
                 good = len(shown) >= need and not broken and not never
                 ok &= good
                 print(f"{asset}: {len(shown)} picture(s) rendered {[a for a, _ in shown]}, {len(broken)} broken"
                       f"{', NEVER MATERIALIZED' if never else ''} -> {'ok' if good else 'FAIL'}", flush=True)
+            # The global lineage graph: as it first opens (Dagster collapses every group), and through the link
+            # `umi ui` prints (every group expanded).
+            groups = ",".join(f"global@global:{g}" for g in ("catalog", "dataset", "episodes", "evaluation", "ingest",
+                                                             "markers", "slam", "training"))
+            for name, url in (("lineage", "/asset-groups"), ("lineage_expanded", f"/asset-groups?expanded={groups}")):
+                page.goto(base + url, wait_until="networkidle", timeout=120_000)
+                page.wait_for_timeout(5000)
+                page.screenshot(path=str(args.out / f"{name}.png"))
+                drawn = page.evaluate("""names => {  // a node shows its name, or a long one cut in the middle
+                    const texts = Array.from(document.querySelectorAll('div, span')).map(e => e.textContent.trim());
+                    return names.filter(a => texts.some(t => t === a || (t.length < a.length + 3 &&
+                        t.startsWith(a.slice(0, 4)) && t.endsWith(a.slice(-8)) && /(\\.\\.\\.|\u2026)/.test(t))));
+                }""", list(LINEAGE_ASSETS))
+                report[f"{name}_assets_drawn"] = drawn
+                print(f"{name} ({url}): {len(drawn)}/{len(LINEAGE_ASSETS)} assets drawn", flush=True)
+            ok &= len(report["lineage_expanded_assets_drawn"]) == len(LINEAGE_ASSETS)  # type: ignore[arg-type]
             browser.close()
         rest = args.wait_s - (time.time() - t_start)
         if rest > 0:

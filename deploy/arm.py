@@ -1,9 +1,9 @@
-"""The arm and camera interfaces the latency-matched controller drives (DESIGN.md section 7).
+"""The arm and camera interfaces the latency-matched controller drives (docs/DESIGN.md section 7).
 
 Two backends implement them: :mod:`deploy.sim_arm` (a MuJoCo arm stepped in simulated time) and
 :mod:`deploy.franky_backend` (a Franka FR3 through franky-control). The controller sees nothing else of a robot.
 
-Frames and units (DESIGN.md section 4): metres, radians, seconds. Poses ``T_a_b`` (4x4) map points
+Frames and units (docs/DESIGN.md section 4): metres, radians, seconds. Poses ``T_a_b`` (4x4) map points
 in frame ``b`` to frame ``a``. ``world`` is the table tag frame; ``base`` the arm's base frame; the
 TCP is the fingertip midpoint with the camera frame's orientation. ``T_world_base`` is where the
 backend stands in the world (its placement, calibrated or configured); a backend that only knows

@@ -317,21 +317,30 @@ def results_table(rows: list[dict[str, Any]]) -> pa.Table:
     return pa.Table.from_pylist([{k: r[k] for k in RESULT_COLUMNS} for r in rows], schema=schema)
 
 
-def success_table(rows: list[dict[str, Any]]) -> str:
-    """A plain-text table: one line per (robot, task, policy, latency matching, speed)."""
+def success_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (robot, task, policy, latency matching, speed): episodes, success and objects (percent)."""
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((r["robot"], r["task"], r["policy"], r["latency_matching"], r["speed"]), []).append(r)
+    out = []
+    for (robot, task, policy, lm, speed), rs in groups.items():
+        ot, os_ = sum(r["objects_total"] for r in rs), sum(r["objects_success"] for r in rs)
+        out.append({"robot": robot, "task": task, "policy": policy, "latency_matching": bool(lm),
+                    "speed": float(speed), "episodes": len(rs), "successes": sum(bool(r["success"]) for r in rs),
+                    "success_pct": round(100.0 * sum(bool(r["success"]) for r in rs) / len(rs), 1),
+                    "objects_pct": round(100.0 * os_ / max(ot, 1), 1)})
+    return out
+
+
+def success_table(rows: list[dict[str, Any]]) -> str:
+    """A plain-text table of :func:`success_rows`."""
     head = f"{'robot':8s} {'task':16s} {'policy':22s} {'latency':8s} {'speed':>5s} {'episodes':>8s} " \
            f"{'success':>8s} {'objects':>9s}"
     lines = [head, "-" * len(head)]
-    for (robot, task, policy, lm, speed), rs in groups.items():
-        n = len(rs)
-        ok = sum(r["success"] for r in rs)
-        ot, os_ = sum(r["objects_total"] for r in rs), sum(r["objects_success"] for r in rs)
-        pol = policy if len(policy) <= 22 else "..." + policy[-19:]
-        lines.append(f"{robot:8s} {task:16s} {pol:22s} {'on' if lm else 'off':8s} {speed:5.2f} {n:8d} "
-                     f"{100.0 * ok / n:7.1f}% {100.0 * os_ / max(ot, 1):8.1f}%")
+    for g in success_rows(rows):
+        pol = g["policy"] if len(g["policy"]) <= 22 else "..." + g["policy"][-19:]
+        lines.append(f"{g['robot']:8s} {g['task']:16s} {pol:22s} {'on' if g['latency_matching'] else 'off':8s} "
+                     f"{g['speed']:5.2f} {g['episodes']:8d} {g['success_pct']:7.1f}% {g['objects_pct']:8.1f}%")
     return "\n".join(lines)
 
 

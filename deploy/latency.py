@@ -80,7 +80,7 @@ class LatencyCalibration:
 
 
 def default_latency_path(robot: str, root: str | os.PathLike[str] | None = None) -> Path:
-    """``$UMI_DATA/calibration/latency_<robot>.json`` (DESIGN.md section 3's data root)."""
+    """``$UMI_DATA/calibration/latency_<robot>.json`` (docs/DESIGN.md section 3's data root)."""
     from umi_ops.artifacts import data_root
 
     return data_root(root) / "calibration" / f"latency_{robot}.json"

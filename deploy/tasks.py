@@ -8,8 +8,10 @@ scripted plan from the true scene state, and the automatic success check.
 - ``box_lift`` (two arms): the virtual gripper's two-handed task, the long box lifted by both ends,
   carried and put down where planned.
 
-Plans are in the table-tag frame and start at the arm's pose (:func:`pose_plan`: minimum-jerk position,
-shortest-arc rotation per segment). They are what :class:`deploy.scripted.ScriptedPolicy` follows.
+Each task is one definition: its objects, the demonstrator's plan, the scripted robot's plan and the success check
+live in its module under :mod:`umi_ops.sim.tasks` (``robot_plan``, ``check``); a deploy task adds only the work
+cell (arm placement, start pose and width, safety limits, what the simulated fingers can grip). Plans are in the
+table-tag frame and start at the arm's pose; they are what :class:`deploy.scripted.ScriptedPolicy` follows.
 N tasks + M methods: a task is one class in :data:`DEPLOY_TASKS`; nothing else branches on its name.
 """
 
@@ -27,32 +29,23 @@ from deploy.controller import SafetyConfig
 from deploy.sim_world import Grippable, SimWorld
 from umi_ops import se3
 from umi_ops.kinematics.feasibility import RobotPlacement, default_placement
-from umi_ops.sim.motion import DenseTrajectory, PoseKey, pose_plan
+from umi_ops.sim.motion import DenseTrajectory
 from umi_ops.sim.tasks import box_lift as box
 from umi_ops.sim.tasks import cup_arrangement as cup
 from umi_ops.sim.tasks import dynamic_toss as toss
-from umi_ops.sim.tasks.base import Task
+from umi_ops.sim.tasks.base import EpisodeEnd, Task, TaskOutcome
+from umi_ops.sim.tasks.common import key
 
 FloatArray = NDArray[np.float64]
 
 
-def key(p: FloatArray, yaw: float, pitch: float, width: float, duration: float = 1.0, hold: float = 0.0,
-        roll: float = 0.0) -> PoseKey:
-    """A :class:`PoseKey` from a position and the virtual gripper's yaw/pitch/roll convention."""
-    return PoseKey.at(p, yaw, pitch, width, duration, hold, roll)
+__all__ = ["DEPLOY_TASKS", "BoxLiftTask", "CupArrangementTask", "DeployTask", "DynamicTossTask", "TaskOutcome",
+           "episode_end", "get_deploy_task"]
 
 
-def yaw_of(T: FloatArray) -> float:
-    """Heading (rad) of an object's x axis in the table plane."""
-    return math.atan2(T[1, 0], T[0, 0])
-
-
-@dataclass(frozen=True)
-class TaskOutcome:
-    success: bool
-    objects_total: int
-    objects_success: int
-    detail: str
+def episode_end(world: SimWorld) -> EpisodeEnd:
+    """What a task's success check sees of the world at an episode's end."""
+    return EpisodeEnd(world.object_poses(), world.held(), world.gripped, world.initial_objects)
 
 
 class DeployTask(Protocol):
@@ -97,10 +90,6 @@ class DeployTask(Protocol):
         ...
 
 
-HANDLE_TOL = math.radians(15.0)
-UPRIGHT_TOL = math.radians(12.0)
-
-
 @dataclass(frozen=True)
 class CupArrangementTask:
     name: str = "cup_arrangement"
@@ -126,51 +115,10 @@ class CupArrangementTask:
         return cup.sample_objects(rng)  # the demonstrations' own distribution
 
     def plan(self, start: list[FloatArray], width: list[float], objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
-        T0 = start[0]
-        c, s = objects["cup"], objects["saucer"]
-        cup_xy, saucer_xy = c[:2, 3], s[:2, 3]
-        delta = cup.handle_turn(c)
-        _, a_g, a_p = cup.headings(T0[:2, 3], c, delta)  # share the turn between grasp and place
-        pitch = 1.0
-        look_g = np.array([-math.sin(a_g), math.cos(a_g), 0.0])
-        look_p = np.array([-math.sin(a_p), math.cos(a_p), 0.0])
-        top = np.array([*cup_xy, cup.GRASP_Z])
-        pre = top - 0.05 * look_g + np.array([0.0, 0.0, 0.07])
-        lift = top + np.array([0.0, 0.0, 0.1])
-        over = np.array([*saucer_xy, cup.PLACE_Z + 0.08])
-        place = np.array([*saucer_xy, cup.PLACE_Z])
-        retreat = place - 0.08 * look_p + np.array([0.0, 0.0, 0.12])
-        w_open, w_grip = cup.W_OPEN, cup.W_GRIP
-        mid = 0.5 * (lift + over)
-        keys = [
-            PoseKey(T0, width[0], hold=0.1),
-            key(pre, a_g, pitch, w_open, duration=_travel(T0[:3, 3], pre), hold=0.1),
-            key(top, a_g, pitch, w_open, duration=0.9, hold=0.1),
-            key(top, a_g, pitch, w_grip, duration=0.5, hold=0.2),
-            key(lift, a_g, pitch - 0.1, w_grip, duration=0.8),
-            key(mid, a_g + 0.5 * delta, pitch - 0.1, w_grip, duration=0.5 * _travel(lift, over) + 0.3 * abs(delta)),
-            key(over, a_p, pitch - 0.1, w_grip, duration=0.5 * _travel(lift, over) + 0.3 * abs(delta), hold=0.1),
-            key(place, a_p, pitch, w_grip, duration=0.8, hold=0.2),
-            key(place, a_p, pitch, w_open, duration=0.5, hold=0.1),
-            key(retreat, a_p, 0.7, w_open, duration=0.9, hold=0.3),
-        ]
-        return [pose_plan(keys)]
+        return self.sim_task.robot_plan(start, width, objects)
 
     def evaluate(self, world: SimWorld) -> TaskOutcome:
-        objects, held = world.object_poses(), world.held()
-        c, s = objects["cup"], objects["saucer"]
-        tilt = math.acos(float(np.clip(c[2, 2], -1.0, 1.0)))
-        off = float(np.linalg.norm(c[:2, 3] - s[:2, 3]))
-        on_saucer = off < cup.SAUCER_RADIUS - cup.CUP_RADIUS + 0.012 and c[2, 3] > s[2, 3] + 0.005 \
-            and c[2, 3] < s[2, 3] + 0.03
-        handle = cup.wrap(yaw_of(c) - cup.HANDLE_GOAL_YAW)
-        checks = {"released": "cup" not in held, "upright": tilt < UPRIGHT_TOL, "on the saucer": on_saucer,
-                  "handle left": abs(handle) < HANDLE_TOL}
-        ok = all(checks.values())
-        detail = (f"tilt {math.degrees(tilt):.1f} deg, {off * 1000:.0f} mm from the saucer centre, handle "
-                  f"{math.degrees(handle):+.1f} deg from the left")
-        failed = [k for k, v in checks.items() if not v]
-        return TaskOutcome(ok, 1, int(ok), detail if ok else f"not {', not '.join(failed)}: {detail}")
+        return self.sim_task.check(episode_end(world))
 
 
 @dataclass(frozen=True)
@@ -199,23 +147,17 @@ class DynamicTossTask:
         return self.sim_task.sample_objects(rng)  # type: ignore[attr-defined, no-any-return]
 
     def plan(self, start: list[FloatArray], width: list[float], objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
-        keys, releases = toss.toss_keys(start[0], width[0], [objects[n] for n in toss.OBJECTS], self.params)
-        return [toss.toss_motion(keys, releases)]
+        return toss.DynamicToss().robot_plan(start, width, objects, self.params)
 
     def evaluate(self, world: SimWorld) -> TaskOutcome:
-        objects = world.object_poses()
-        inside = toss.objects_in_bins(objects)
-        n = sum(inside)
-        where = ", ".join(f"{name} {'in' if ok else 'not in'} its bin at {np.round(objects[name][:3, 3], 2).tolist()}"
-                          for name, ok in zip(toss.OBJECTS, inside, strict=True))
-        return TaskOutcome(n == len(inside), len(inside), n, where)
+        return self.sim_task.check(episode_end(world))
 
 
 @dataclass(frozen=True)
 class BoxLiftTask:
     """The two-handed task of the virtual gripper (:mod:`umi_ops.sim.tasks.box_lift`) on two arms: grasp the
-    long box by its ends, lift it, carry it ``carry`` (m, table frame) and put it down; success when it rests
-    there within ``tol`` m, level within 5 deg, and both grippers have let go."""
+    long box by its ends, lift it, carry it :data:`~umi_ops.sim.tasks.box_lift.CARRY` (m, table frame) and put it
+    down (plan and success check: :class:`~umi_ops.sim.tasks.box_lift.BoxLift`)."""
 
     name: str = "box_lift"
     sim_task: Task = field(default_factory=box.BoxLift)
@@ -225,9 +167,6 @@ class BoxLiftTask:
     grippables: tuple[Grippable, ...] = (
         Grippable("box", 2 * box.BOX_HALF[1], (-box.BOX_HALF[0], 0.0, 0.0), (box.BOX_HALF[0], 0.0, 0.0)),)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
-    carry: tuple[float, float] = (0.06, -0.04)
-    lift: float = 0.12
-    tol: float = 0.02
 
     def placement(self, robot: str, arm: int) -> RobotPlacement:
         return default_placement(robot, arm, 2)
@@ -243,58 +182,11 @@ class BoxLiftTask:
         p = np.array([rng.uniform(-0.04, 0.04), rng.uniform(0.08, 0.16), box.BOX_HALF[2]])
         return {"box": se3.make_T(Rotation.from_euler("z", rng.uniform(-0.15, 0.15)), p)}
 
-    def target(self, box0: FloatArray) -> FloatArray:
-        T = box0.copy()
-        T[:2, 3] += np.array(self.carry)
-        return T
-
     def plan(self, start: list[FloatArray], width: list[float], objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
-        b0 = objects["box"]
-        b1 = self.target(b0)
-        yaw_b = yaw_of(b0)
-        w_open, w_grip = 0.078, 2 * box.BOX_HALF[1] - 0.003
-        pitch = 0.7
-        t_pre = max(_travel(start[i][:3, 3], self._grasp(b0, i)) for i in range(2))
-        plans = []
-        for i in range(2):
-            side = -1 if i == 0 else 1
-            heading = yaw_b + side * math.pi / 2  # look along the box towards its centre
-            out = np.array([side * math.cos(yaw_b), side * math.sin(yaw_b), 0.0])
-            g0, g1 = self._grasp(b0, i), self._grasp(b1, i)
-            up = 0.5 * (g0 + g1) + np.array([0.0, 0.0, self.lift])
-            keys = [PoseKey(start[i], width[i], hold=0.1),
-                    key(g0 + 0.05 * out + np.array([0.0, 0.0, 0.05]), heading, pitch, w_open, duration=t_pre, hold=0.1),
-                    key(g0, heading, pitch, w_open, duration=0.8, hold=0.1),
-                    key(g0, heading, pitch, w_grip, duration=0.5, hold=0.2),
-                    key(up, heading, pitch, w_grip, duration=1.2),
-                    key(g1, heading, pitch, w_grip, duration=1.2, hold=0.2),
-                    key(g1, heading, pitch, w_open, duration=0.5, hold=0.1),
-                    key(g1 + 0.1 * out + np.array([0.0, 0.0, 0.1]), heading, 0.55, w_open, duration=0.9, hold=0.3)]
-            plans.append(pose_plan(keys))
-        return plans
-
-    @staticmethod
-    def _grasp(T_box: FloatArray, arm: int) -> FloatArray:
-        side = -1 if arm == 0 else 1
-        local = np.array([side * (box.BOX_HALF[0] - box.GRASP_INSET), 0.0, 0.012])
-        return se3.transform_points(T_box, local[None])[0]
+        return self.sim_task.robot_plan(start, width, objects)
 
     def evaluate(self, world: SimWorld) -> TaskOutcome:
-        b, goal = world.object_poses()["box"], self.target(world.initial_objects["box"])
-        held = world.held()
-        off = float(np.linalg.norm(b[:2, 3] - goal[:2, 3]))
-        tilt = math.acos(float(np.clip(b[2, 2], -1.0, 1.0)))
-        checks = {"held by both grippers": world.gripped.get("box", set()) == {0, 1}, "released": "box" not in held,
-                  "at the target": off < self.tol,
-                  "level": tilt < math.radians(5.0), "on the table": abs(b[2, 3] - box.BOX_HALF[2]) < 0.01}
-        ok = all(checks.values())
-        detail = f"{off * 1000:.0f} mm from the target, tilt {math.degrees(tilt):.1f} deg"
-        failed = [k for k, v in checks.items() if not v]
-        return TaskOutcome(ok, 1, int(ok), detail if ok else f"not {', not '.join(failed)}: {detail}")
-
-
-def _travel(a: FloatArray, b: FloatArray, speed: float = 0.25) -> float:
-    return max(0.6, float(np.linalg.norm(np.asarray(b) - np.asarray(a))) / speed)
+        return self.sim_task.check(episode_end(world))
 
 
 DEPLOY_TASKS: dict[str, DeployTask] = {t.name: t for t in (CupArrangementTask(), DynamicTossTask(), BoxLiftTask())}

@@ -134,6 +134,31 @@ def evaluate(
     typer.echo(f"results, videos and joint-velocity plots in {out} (run {res.run_id})")
 
 
+@app.command("ui")
+def ui(
+    port: Annotated[int, typer.Option(help="Port of the web UI.")] = 3000,
+    root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
+) -> None:
+    """Start the Dagster UI and daemon (``dagster dev``) on the data root: sensors tick, runs go to its instance.
+    Prints the lineage link with every group expanded (the UI opens them collapsed)."""
+    import os
+    import shutil
+    import sys
+
+    from pipelines.definitions import defs
+
+    r = data_root(root).resolve()
+    env = {**os.environ, "UMI_DATA": str(r), "DAGSTER_HOME": os.environ.get("DAGSTER_HOME") or str(r / "dagster_home")}
+    Path(env["DAGSTER_HOME"]).mkdir(parents=True, exist_ok=True)
+    graph = defs.resolve_asset_graph()
+    groups = sorted({graph.get(k).group_name for k in graph.get_all_asset_keys()} - {None})
+    typer.echo(f"UMI_DATA={r} DAGSTER_HOME={env['DAGSTER_HOME']}")
+    expanded = ",".join(f"global@global:{g}" for g in groups)  # the UI's group ids
+    typer.echo(f"lineage, every group open: http://127.0.0.1:{port}/asset-groups?expanded={expanded}")
+    dagster = shutil.which("dagster", path=str(Path(sys.executable).parent)) or "dagster"
+    os.execvpe(dagster, [dagster, "dev", "-m", "pipelines.definitions", "-p", str(port)], env)
+
+
 def _given(**options: object) -> dict[str, object]:
     """The options given on the command line (None: not given, the asset config's default applies)."""
     return {k: v for k, v in options.items() if v is not None}

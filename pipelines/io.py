@@ -5,6 +5,7 @@ from pathlib import Path
 import pyarrow as pa
 from dagster import ConfigurableIOManager, InputContext, OutputContext
 
+from pipelines.metadata import relative_path
 from umi_ops.artifacts import data_root, read_artifact, write_artifact
 
 
@@ -18,8 +19,9 @@ class ParquetIOManager(ConfigurableIOManager):  # type: ignore[misc]
 
     def handle_output(self, context: OutputContext, obj: pa.Table | dict[str, pa.Table]) -> None:
         asset = context.asset_key.to_python_identifier()
-        paths = write_artifact(self._root(), asset, context.partition_key, obj)
-        context.add_output_metadata({"paths": [str(p) for p in paths]})
+        root = self._root()
+        paths = write_artifact(root, asset, context.partition_key, obj)
+        context.add_output_metadata({"paths": [relative_path(p, root) for p in paths]})  # under $UMI_DATA
 
     def load_input(self, context: InputContext) -> pa.Table | dict[str, pa.Table]:
         asset = context.asset_key.to_python_identifier()

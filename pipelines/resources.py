@@ -1,4 +1,4 @@
-"""Where data lives (DESIGN.md section 3)."""
+"""Where data lives (docs/DESIGN.md section 3)."""
 
 from __future__ import annotations
 

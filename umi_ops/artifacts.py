@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 
 
 def data_root(root: str | os.PathLike[str] | None = None) -> Path:
-    """The data root (DESIGN.md section 3): ``root`` if given, else ``$UMI_DATA``, else ``./umi_data``."""
+    """The data root (docs/DESIGN.md section 3): ``root`` if given, else ``$UMI_DATA``, else ``./umi_data``."""
     return Path(root) if root else Path(os.environ.get("UMI_DATA", "umi_data"))
 
 

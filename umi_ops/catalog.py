@@ -1,9 +1,10 @@
 """The DuckDB catalog: ``$UMI_DATA/catalog.duckdb`` holds views over every scene's Parquet
-artifacts (DESIGN.md section 5), so people query their data with SQL.
+artifacts (docs/DESIGN.md section 5), so people query their data with SQL.
 
 The catalog holds no data of its own: views over ``read_parquet`` globs, rebuilt into a
 temporary file and renamed into place under a file lock (DuckDB allows one writer per
-file; parallel scene runs must not write it at once). Readers open it read-only.
+file; parallel scene runs must not write it at once). Readers open it read-only. The views,
+and the asset and table each reads, are :data:`umi_ops.names.VIEWS`.
 """
 
 from __future__ import annotations
@@ -19,24 +20,7 @@ from pathlib import Path
 import duckdb
 import pyarrow as pa
 
-# view name -> (asset, table file inside the asset's scene folder, or None for <scene>.parquet)
-VIEWS: dict[str, tuple[str, str | None]] = {
-    "raw_videos": ("raw_videos", None),
-    "videos": ("video_timestamps", "videos"),
-    "frames": ("video_timestamps", "frames"),
-    "imu": ("video_timestamps", "imu"),
-    "tag_detections": ("tag_detections", None),
-    "gripper_calibrations": ("gripper_calibration", "gripper_calibrations"),
-    "gripper_widths": ("gripper_calibration", "widths"),
-    "camera_calibrations": ("camera_calibration", None),
-    "scene_maps": ("scene_map", "map_summary"),
-    "map_keyframes": ("scene_map", "keyframes"),
-    "trajectories": ("localized_trajectories", "trajectories"),
-    "localization": ("localized_trajectories", "localization"),
-    "episodes": ("filtered_episodes", "episodes"),
-    "steps": ("filtered_episodes", "steps"),
-    "feasibility": ("filtered_episodes", "feasibility"),
-}
+from umi_ops.names import FIRST_SCENE_ASSET, TABLES, VIEWS, View, table_glob
 
 
 @dataclass(frozen=True)
@@ -45,14 +29,36 @@ class CatalogInfo:
     views: dict[str, int]  # view -> row count
 
 
-def _glob(root: Path, asset: str, table: str | None) -> str:
-    base = (root / "artifacts" / asset).resolve()
-    return str(base / "*" / f"{table}.parquet") if table else str(base / "*.parquet")
+class MissingViewError(FileNotFoundError):
+    """Required catalog views without files; the message names the asset to materialize for each."""
+
+
+def _files(root: Path, pattern: str) -> list[str]:
+    return glob.glob(str(root.resolve() / pattern))
+
+
+def missing_views(root: Path) -> list[View]:
+    """The required views that have no files under ``root``, once any scene has entered the pipeline
+    (a ``raw_videos`` artifact exists); none before that (a fresh data root, hand-made artifacts)."""
+    root = Path(root)
+    first = TABLES[FIRST_SCENE_ASSET][0]
+    if not _files(root, table_glob(FIRST_SCENE_ASSET, first)):
+        return []
+    return [v for v in VIEWS if v.required and not _files(root, v.pattern)]
 
 
 def build_catalog(root: Path) -> CatalogInfo:
-    """(Re)build the catalog's views over the artifacts that exist under ``root``."""
+    """(Re)build the catalog's views over the artifacts that exist under ``root``.
+
+    A view without files is left out while nothing requires it: an optional view always, a required
+    one until some scene has entered the pipeline. After that a required view without files (an asset
+    renamed, a stage never run) raises :class:`MissingViewError` naming the asset to materialize, and
+    the previous catalog stays as it was."""
     root = Path(root)
+    missing = missing_views(root)
+    if missing:
+        raise MissingViewError("\n".join(
+            f"view {v.name}: no files under {v.pattern}; materialize {v.asset}" for v in missing))
     root.mkdir(parents=True, exist_ok=True)
     final = root / "catalog.duckdb"
     with open(root / ".catalog.lock", "w") as lock:
@@ -63,15 +69,15 @@ def build_catalog(root: Path) -> CatalogInfo:
         counts: dict[str, int] = {}
         try:
             con = duckdb.connect(tmp)
-            for view, (asset, table) in VIEWS.items():
-                pattern = _glob(root, asset, table)
-                if not glob.glob(pattern):  # no scene has this table yet
+            for v in VIEWS:
+                if not _files(root, v.pattern):  # no scene has this table yet
                     continue
+                pattern = str(root.resolve() / v.pattern)
                 con.execute(
-                    f"CREATE VIEW {view} AS SELECT * FROM read_parquet('{pattern}', union_by_name = true)"
+                    f"CREATE VIEW {v.name} AS SELECT * FROM read_parquet('{pattern}', union_by_name = true)"
                 )
-                row = con.execute(f"SELECT count(*) FROM {view}").fetchone()
-                counts[view] = int(row[0]) if row else 0
+                row = con.execute(f"SELECT count(*) FROM {v.name}").fetchone()
+                counts[v.name] = int(row[0]) if row else 0
             con.close()
             os.replace(tmp, final)
         except BaseException:

@@ -1,4 +1,4 @@
-"""Physical defaults of a UMI gripper (DESIGN.md section 6) as typed, validated configs.
+"""Physical defaults of a UMI gripper (docs/DESIGN.md section 6) as typed, validated configs.
 
 These follow UMI's real gripper so that a real session runs with no configuration.
 Change them only through configuration, never by editing numbers in algorithm code.

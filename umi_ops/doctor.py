@@ -1,6 +1,6 @@
 """``umi doctor SCENE``: every problem the pipeline found in one scene, with its reason and what to do.
 
-Reads the catalog only (the tables are where bad input shows up, DESIGN.md section 5): files that
+Reads the catalog only (the tables are where bad input shows up, docs/DESIGN.md section 5): files that
 could not be used, the gripper calibration, the map, the localization, rejected episodes and the
 robots that cannot follow an episode. Nothing is changed.
 """

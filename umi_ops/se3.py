@@ -1,6 +1,6 @@
 """SE(3) helpers: 4x4 homogeneous transforms, quaternions (scalar first), pose columns.
 
-Convention (DESIGN.md section 4): ``T_a_b`` maps points in frame ``b`` to frame ``a``.
+Convention (docs/DESIGN.md section 4): ``T_a_b`` maps points in frame ``b`` to frame ``a``.
 Rotations go through :mod:`scipy.spatial.transform`; nothing here is hand-rolled
 beyond composing 4x4 matrices.
 """
@@ -69,12 +69,12 @@ def from_pose7(pose: FloatArray) -> FloatArray:
 
 
 def pose_column_names(prefix: str) -> list[str]:
-    """``["<prefix>_x", ..., "<prefix>_qz"]`` as in DESIGN.md section 4."""
+    """``["<prefix>_x", ..., "<prefix>_qz"]`` as in docs/DESIGN.md section 4."""
     return [f"{prefix}_{s}" for s in POSE_SUFFIXES]
 
 
 def pose_columns(prefix: str, T: FloatArray) -> dict[str, FloatArray]:
-    """Transforms (N,4,4) -> the seven Parquet columns of DESIGN.md section 4."""
+    """Transforms (N,4,4) -> the seven Parquet columns of docs/DESIGN.md section 4."""
     p7 = to_pose7(T).reshape(-1, 7)
     return {name: p7[:, i] for i, name in enumerate(pose_column_names(prefix))}
 

@@ -1,20 +1,23 @@
 """``episode_catalog``: the DuckDB file with views over every scene's Parquet artifacts."""
 
-from dagster import AssetExecutionContext, MaterializeResult, MetadataValue, asset
+from dagster import AssetExecutionContext, AssetKey, Failure, MaterializeResult, MetadataValue, asset
 
-from pipelines.assets.episodes import filtered_episodes
-from pipelines.assets.ingest import video_timestamps
-from pipelines.assets.markers import gripper_calibration, tag_detections
+from pipelines.metadata import relative_path
 from pipelines.resources import UmiData
-from umi_ops.catalog import build_catalog
+from umi_ops.catalog import MissingViewError, build_catalog
+from umi_ops.names import EPISODE_CATALOG, catalog_assets
 
 
-@asset(group_name="catalog", deps=[video_timestamps, tag_detections, gripper_calibration, filtered_episodes])
+# Upstream: every asset a view reads (umi_ops.names.VIEWS), so the lineage Dagster shows is the catalog's.
+@asset(name=EPISODE_CATALOG, group_name="catalog", deps=[AssetKey(a) for a in catalog_assets()])
 def episode_catalog(context: AssetExecutionContext, umi: UmiData) -> MaterializeResult:
     """Rebuild ``$UMI_DATA/catalog.duckdb`` (views only; one writer at a time under a file lock)."""
-    info = build_catalog(umi.path)
+    try:
+        info = build_catalog(umi.path)
+    except MissingViewError as e:
+        raise Failure(description=f"catalog {umi.path / 'catalog.duckdb'} not rebuilt:\n{e}") from None
     context.log.info(f"catalog {info.path}: " + ", ".join(f"{v} {n} rows" for v, n in info.views.items()))
     return MaterializeResult(metadata={
-        "path": MetadataValue.path(str(info.path)),
+        "path": MetadataValue.path(relative_path(info.path, umi.path)),
         **{f"{v}/row_count": n for v, n in info.views.items()},
     })

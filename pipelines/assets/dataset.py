@@ -15,7 +15,7 @@ from pydantic import Field
 
 from pipelines.assets.catalog import episode_catalog
 from pipelines.defaults import library_default
-from pipelines.metadata import markdown_counts
+from pipelines.metadata import markdown_counts, relative_path
 from pipelines.resources import UmiData
 
 _BUILD = "umi_ops.datasets.config:DatasetConfig"
@@ -58,7 +58,7 @@ def training_dataset(context: AssetExecutionContext, config: DatasetConfig, umi:
     for s in sel.episodes.column("scene").to_pylist():
         per_scene[s] = per_scene.get(s, 0) + 1
     return MaterializeResult(metadata={
-        "path": MetadataValue.path(str(out_dir)),
+        "path": MetadataValue.path(relative_path(out_dir, Path(umi.path))),
         "selection": MetadataValue.text(sel.sql),
         "episodes": info.n_episodes, "frames": info.n_frames, "fps": info.fps,
         "summary": markdown_counts("episodes per scene", [(s, str(n)) for s, n in sorted(per_scene.items())],

@@ -7,7 +7,7 @@ from pydantic import Field
 
 from pipelines.assets.training import trained_checkpoint
 from pipelines.defaults import library_default
-from pipelines.metadata import picture, rows_table
+from pipelines.metadata import picture, relative_path, rows_table
 from pipelines.resources import UmiData
 
 _ROLLOUT = "deploy.evaluation:RolloutConfig"
@@ -35,7 +35,7 @@ def policy_evaluation(context: AssetExecutionContext, config: EvaluationConfig, 
     """Run the checkpoint on every configured robot through the latency-matched controller; results.parquet,
     rollout videos and joint-velocity plots in ``$UMI_DATA/artifacts/policy_evaluation/<checkpoint>/``, the
     success table as metadata."""
-    from deploy.evaluation import evaluate_policy, success_table
+    from deploy.evaluation import evaluate_policy, success_rows, success_table
 
     root = Path(umi.path)
     policy = "scripted" if config.checkpoint == "scripted" else str(root / "checkpoints" / config.checkpoint)
@@ -58,8 +58,8 @@ def policy_evaluation(context: AssetExecutionContext, config: EvaluationConfig, 
     table = success_table(rows)
     context.log.info("\n" + table)
     return MaterializeResult(metadata={
-        "path": MetadataValue.path(str(out)), "episodes": len(rows), **rates,
-        "success_table": MetadataValue.md("```\n" + table + "\n```"),
+        "path": MetadataValue.path(relative_path(out, root)), "episodes": len(rows), **rates,
+        "success_table": rows_table(success_rows(rows)),
         "episodes_table": rows_table([{
             "robot": r["robot"], "episode": int(r["episode"]), "success": bool(r["success"]),
             "latency_matching": bool(r["latency_matching"]), "detail": str(r["detail"]),

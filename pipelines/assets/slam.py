@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING
 import pyarrow as pa
 from dagster import AssetExecutionContext, MetadataValue, Output, asset
 
-from pipelines.metadata import markdown_counts, picture, table_metadata
+from pipelines.metadata import markdown_counts, picture, relative_path, table_metadata
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
 
@@ -62,7 +62,7 @@ def scene_map(
         **table_metadata("map_summary", out["map_summary"]),
         **table_metadata("keyframes", out["keyframes"]),
         "status": s["status"], "reason": s["reason"] or "",
-        "map_dir": MetadataValue.path(str(map_dir)),
+        "map_dir": MetadataValue.path(relative_path(map_dir, umi.path)),
         "summary": markdown_counts(f"scene {scene}: map", facts, ("fact", "value")),
     })
 

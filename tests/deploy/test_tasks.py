@@ -146,3 +146,15 @@ def test_rollout_video_shows_both_views(tmp_path) -> None:  # type: ignore[no-un
     assert left.std() > 20  # the third-person view
     assert right[:, :60].mean() < 10 and right[150:210, 200:280].mean() > 40  # the fisheye circle in black
     assert not list(tmp_path.glob(".*part*"))  # written to a temporary name and renamed
+
+
+def test_each_task_is_one_definition() -> None:
+    """A deploy task's plan and success check are its virtual task's, defined in the one module beside its objects
+    and the demonstrator (issue M: the copies had drifted, the cup put down at +3 mm in one and +4 mm in the other)."""
+    import inspect
+
+    for name, task in DEPLOY_TASKS.items():
+        sim = type(task.sim_task)
+        where = {m: inspect.getmodule(getattr(sim, m)) for m in ("objects_xml", "plan_demo", "robot_plan", "check")}
+        assert len(set(where.values())) == 1, f"{name}: {where}"
+        assert sim.__module__ == f"umi_ops.sim.tasks.{name}"

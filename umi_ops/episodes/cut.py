@@ -20,7 +20,7 @@ Steps are on a grid at ``freq_hz`` from the episode start. For two grippers the 
 where both are usable, and each step takes, per gripper, the nearest usable frame within
 ``max_sync_s`` (1/60 s, as the UMI paper does); a step without one for both grippers ends
 the piece there. Each step of a pair also holds ``rel_*``: that gripper's TCP pose in the other
-gripper's TCP frame (the policy's inter-gripper proprioception, DESIGN.md section 7). Tables: :data:`EPISODES_SCHEMA` and :data:`STEPS_SCHEMA` (DESIGN.md section 5;
+gripper's TCP frame (the policy's inter-gripper proprioception, docs/DESIGN.md section 7). Tables: :data:`EPISODES_SCHEMA` and :data:`STEPS_SCHEMA` (docs/DESIGN.md section 5;
 the ``feasible_<robot>`` columns are added by the kinematic filter).
 """
 

@@ -1,6 +1,6 @@
 """The ``filtered_episodes`` stage of a scene: cut episodes, then check each valid one per robot.
 
-Tables (DESIGN.md section 5):
+Tables (docs/DESIGN.md section 5):
 
 - ``episodes``: :data:`umi_ops.episodes.cut.EPISODES_SCHEMA` plus, per robot model ``<r>``,
   ``feasible_<r>`` (null for an episode that is not valid: it was never checked),

@@ -2,7 +2,7 @@
 
 Entry points: :func:`read_gopro` for ``.MP4``/``.MOV`` files, :func:`read_gpmf_payloads` for
 ``.raw``/``.gpmf`` files (``gpmd`` samples laid end to end), :func:`imu_table` for the
-``imu`` table of DESIGN.md section 5. Pure Python + numpy.
+``imu`` table of docs/DESIGN.md section 5. Pure Python + numpy.
 
 Time. Every time is int64 nanoseconds. ``GoProFile.start_t_ns`` is the time of the first
 video frame on the camera clock, in ns since the Unix epoch: the date of ``mvhd``'s
@@ -22,7 +22,7 @@ from ``STMP`` when present, else from the nominal 1.001 s payload spacing.
 
 Axes. ``ImuStream.xyz_stored`` is the data in the file's stored channel order (after
 ``SCAL``); ``ImuStream.xyz`` is in the OpenCV camera frame (x right, y down, z forward) of
-DESIGN.md section 4: ``ORIN`` (or ``ORIO`` + ``MTRX``) names the GoPro body axis of every
+docs/DESIGN.md section 4: ``ORIN`` (or ``ORIO`` + ``MTRX``) names the GoPro body axis of every
 stored channel, and :data:`R_CAM_GOPRO` turns GoPro body axes into camera axes (see the
 derivation beside it). Files that write no ORIN (HERO5, early HERO6 firmware, Fusion) get
 their model's documented order ("ZXY", "YxZ", "yXZ") and a warning. Accelerations in m/s²,
@@ -117,7 +117,7 @@ NS_PER_S = 1_000_000_000
 #: The tests keep both checks.
 R_CAM_GOPRO: npt.NDArray[np.float64] = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])
 
-#: The ``imu`` table of DESIGN.md section 5 (camera frame, m/s² and rad/s, t_ns on the camera clock).
+#: The ``imu`` table of docs/DESIGN.md section 5 (camera frame, m/s² and rad/s, t_ns on the camera clock).
 IMU_SCHEMA = pa.schema(
     [
         pa.field("video_id", pa.string(), nullable=False),

@@ -1,5 +1,5 @@
 """The content side of the ``video_timestamps`` stage: per video its camera, timing, frames and
-IMU, its role and gripper, and how bad input shows up (DESIGN.md sections 3 to 5).
+IMU, its role and gripper, and how bad input shows up (docs/DESIGN.md sections 3 to 5).
 
 :func:`ingest_scene` turns a scene's file registry (:func:`umi_ops.ingest.registry.scan_raw_videos`)
 into three tables, each with its schema defined once here:
@@ -82,7 +82,7 @@ MAX_START_OFFSET_NS = 86_400 * NS_PER_S
 #: Recordings of one serial may touch (chapters), but not overlap by more than this.
 SERIAL_OVERLAP_TOLERANCE_NS = NS_PER_S
 
-#: The ``videos`` table (DESIGN.md section 5), one row per raw video file.
+#: The ``videos`` table (docs/DESIGN.md section 5), one row per raw video file.
 VIDEOS_SCHEMA = pa.schema(
     [
         pa.field("scene", pa.string(), nullable=False),

@@ -1,4 +1,4 @@
-"""ArUco tag detection with poses through the fisheye model (DESIGN.md sections 4 to 6).
+"""ArUco tag detection with poses through the fisheye model (docs/DESIGN.md sections 4 to 6).
 
 Per frame (:func:`detect_frame`, or :class:`TagDetector` to reuse one across frames): the configured tags (finger tags of every gripper and the
 table tag of :class:`~umi_ops.config.TagConfig`; other ids are ignored) are found with

@@ -1,4 +1,4 @@
-"""Accuracy of the marker stage against a virtual session's ground truth (DESIGN.md section 6).
+"""Accuracy of the marker stage against a virtual session's ground truth (docs/DESIGN.md section 6).
 
 Only evaluations and tests read ground truth; the pipeline never does. Figures:
 

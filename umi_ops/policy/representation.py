@@ -1,6 +1,6 @@
 """Observation and action vectors of the policy: TCP poses as relative trajectories, rotations as 6D.
 
-Frames (DESIGN.md section 4): ``T_world_tcp`` maps TCP-frame points to the world (table
+Frames (docs/DESIGN.md section 4): ``T_world_tcp`` maps TCP-frame points to the world (table
 marker) frame. Robot ``i`` is gripper ``i`` (0 = left, 1 = right). Time: the current step is
 ``t``; observations cover ``To`` steps ``t - (To-1)*s, ..., t`` and actions ``Ta`` steps
 ``t, t + s, ..., t + (Ta-1)*s`` (``s`` = down-sampling steps). Actions start at the current

@@ -1,7 +1,7 @@
 """The virtual world as MJCF: a textured room, a table with the table tag, task objects,
 and one or two hand-held grippers (mocap bodies) carrying the fisheye camera rig.
 
-World frame = the table tag's frame (DESIGN.md section 4): origin at the tag centre on
+World frame = the table tag's frame (docs/DESIGN.md section 4): origin at the tag centre on
 the table top (z = 0), z up, x to the tag's right. MuJoCo's world frame is that frame.
 """
 

@@ -10,7 +10,7 @@ The map is built in three steps:
    known intrinsics;
 3. the table tag's four corners are triangulated from every keyframe that saw them, and the
    similarity that maps them onto the tag's printed geometry puts the map in the world frame
-   of DESIGN.md section 4 (metric, origin at the tag centre, z out of the tag). The angle
+   of docs/DESIGN.md section 4 (metric, origin at the tag centre, z out of the tag). The angle
    between that z and gravity measured by the accelerometer in still keyframes is reported.
 
 A map that cannot be built raises :class:`MappingError` with the reason.

@@ -7,7 +7,7 @@ included); on every frame with a visual pose a robust (Huber) pose prior. Visual
 disagree with the smoothed trajectory by more than ``outlier_sigmas`` are dropped and the
 graph is solved again.
 
-States (DESIGN.md section 5, ``trajectories.state``):
+States (docs/DESIGN.md section 5, ``trajectories.state``):
 
 - ``tracked``: the frame has an accepted visual pose;
 - ``inertial``: no visual pose, but the frame lies in a gap between tracked frames of at most

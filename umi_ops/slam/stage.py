@@ -4,7 +4,7 @@
   ``map_summary`` (``status`` ``ok`` or ``failed`` with the ``reason``) and a ``keyframes`` table.
   The map itself (COLMAP model, keyframe features, intrinsics) goes to ``map_dir``.
 - :func:`localize_scene` localizes every demo video in that map (one process per video,
-  ``workers`` at a time) and returns ``trajectories`` (one row per demo frame, DESIGN.md
+  ``workers`` at a time) and returns ``trajectories`` (one row per demo frame, docs/DESIGN.md
   section 5) and ``localization`` (one row per demo video: counts per state, status, reason).
   Each video's trajectory is also written in UMI's ``camera_trajectory.csv`` layout.
 """

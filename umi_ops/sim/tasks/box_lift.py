@@ -12,13 +12,31 @@ from scipy.spatial.transform import Rotation
 
 from umi_ops import se3
 from umi_ops.sim import textures
-from umi_ops.sim.motion import DenseTrajectory, Keyframe, hand_noise, keyframe_motion
+from umi_ops.sim.motion import DenseTrajectory, Keyframe, PoseKey, hand_noise, keyframe_motion, pose_plan
 from umi_ops.sim.scene import SceneAssets, vec
-from umi_ops.sim.tasks.base import Attachment, DemoPlan, FloatArray
-from umi_ops.sim.tasks.common import arrival_times
+from umi_ops.sim.tasks.base import Attachment, DemoPlan, EpisodeEnd, FloatArray, TaskOutcome, outcome
+from umi_ops.sim.tasks.common import arrival_times, key, robot_travel, yaw_of
 
 BOX_HALF = (0.2, 0.026, 0.026)
 GRASP_INSET = 0.035  # TCP this far inboard of each box end
+#: The robot episode: carry the box by CARRY (m, table frame) at LIFT (m) above the table; success when it rests
+#: there within TOL (m), level within 5 deg, after both grippers held it and let go.
+CARRY = (0.06, -0.04)
+LIFT = 0.12
+TOL = 0.02
+
+
+def carry_target(box0: FloatArray) -> FloatArray:
+    """Where the robot episode must put the box that started at ``box0``."""
+    T = box0.copy()
+    T[:2, 3] += np.array(CARRY)
+    return T
+
+
+def _robot_grasp(T_box: FloatArray, arm: int) -> FloatArray:
+    side = -1 if arm == 0 else 1
+    local = np.array([side * (BOX_HALF[0] - GRASP_INSET), 0.0, 0.012])
+    return se3.transform_points(T_box, local[None])[0]
 
 
 class BoxLift:
@@ -104,3 +122,38 @@ class BoxLift:
             attachments=[attach],
             info={"lift_height": float(lift_h), "box_turn": float(dyaw)},
         )
+
+    def robot_plan(self, start: list[FloatArray], width: list[float],
+                   objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
+        b0 = objects["box"]
+        b1 = carry_target(b0)
+        yaw_b = yaw_of(b0)
+        w_open, w_grip = 0.078, 2 * BOX_HALF[1] - 0.003
+        pitch = 0.7
+        t_pre = max(robot_travel(start[i][:3, 3], _robot_grasp(b0, i)) for i in range(2))
+        plans = []
+        for i in range(2):
+            side = -1 if i == 0 else 1
+            heading = yaw_b + side * np.pi / 2  # look along the box towards its centre
+            out = np.array([side * np.cos(yaw_b), side * np.sin(yaw_b), 0.0])
+            g0, g1 = _robot_grasp(b0, i), _robot_grasp(b1, i)
+            up = 0.5 * (g0 + g1) + np.array([0.0, 0.0, LIFT])
+            keys = [PoseKey(start[i], width[i], hold=0.1),
+                    key(g0 + 0.05 * out + np.array([0.0, 0.0, 0.05]), heading, pitch, w_open, duration=t_pre, hold=0.1),
+                    key(g0, heading, pitch, w_open, duration=0.8, hold=0.1),
+                    key(g0, heading, pitch, w_grip, duration=0.5, hold=0.2),
+                    key(up, heading, pitch, w_grip, duration=1.2),
+                    key(g1, heading, pitch, w_grip, duration=1.2, hold=0.2),
+                    key(g1, heading, pitch, w_open, duration=0.5, hold=0.1),
+                    key(g1 + 0.1 * out + np.array([0.0, 0.0, 0.1]), heading, 0.55, w_open, duration=0.9, hold=0.3)]
+            plans.append(pose_plan(keys))
+        return plans
+
+    def check(self, end: EpisodeEnd) -> TaskOutcome:
+        b, goal = end.objects["box"], carry_target(np.asarray(end.initial["box"]))
+        off = float(np.linalg.norm(b[:2, 3] - goal[:2, 3]))
+        tilt = float(np.arccos(np.clip(b[2, 2], -1.0, 1.0)))
+        checks = {"held by both grippers": end.gripped.get("box", set()) == {0, 1}, "released": "box" not in end.held,
+                  "at the target": off < TOL, "level": tilt < np.radians(5.0),
+                  "on the table": abs(b[2, 3] - BOX_HALF[2]) < 0.01}
+        return outcome(checks, f"{off * 1000:.0f} mm from the target, tilt {np.degrees(tilt):.1f} deg")

@@ -21,10 +21,10 @@ from scipy.spatial.transform import Rotation
 
 from umi_ops import se3
 from umi_ops.sim import textures
-from umi_ops.sim.motion import Keyframe, keyframe_motion
+from umi_ops.sim.motion import DenseTrajectory, Keyframe, PoseKey, keyframe_motion, pose_plan
 from umi_ops.sim.scene import SceneAssets, vec
-from umi_ops.sim.tasks.base import Attachment, DemoPlan, FloatArray
-from umi_ops.sim.tasks.common import arrival_times, travel_time
+from umi_ops.sim.tasks.base import Attachment, DemoPlan, EpisodeEnd, FloatArray, TaskOutcome, outcome
+from umi_ops.sim.tasks.common import arrival_times, key, robot_travel, travel_time, yaw_of
 
 CUP_RADIUS = 0.032
 CUP_HALF_HEIGHT = 0.042
@@ -35,6 +35,10 @@ GRASP_Z = 2 * CUP_HALF_HEIGHT - 0.028  # TCP height of the grasp, 28 mm below th
 PLACE_Z = 2 * SAUCER_HALF_HEIGHT + GRASP_Z + 0.004  # TCP height when the cup is put down on the saucer
 W_OPEN, W_GRIP = 0.078, 2 * CUP_RADIUS - 0.003  # finger widths (m): open, holding the cup
 MULTIMODAL_TURN = np.radians(150.0)  # handle errors beyond this are turned either way
+#: The success check (UMI's rubric): upright within UPRIGHT_TOL, on the saucer, the handle within HANDLE_TOL of
+#: the left (world -x: the robot stands on the demonstrator's side of the table), released.
+HANDLE_TOL = np.radians(15.0)
+UPRIGHT_TOL = np.radians(12.0)
 
 #: Where an episode starts: TCP position (m), heading yaw, pitch (rad), finger width (m) of
 #: :func:`umi_ops.sim.motion.orientation`. Robots start exactly here; demonstrations near it.
@@ -182,3 +186,46 @@ class CupArrangement:
                 "saucer_xy": saucer_xy.tolist(),
             },
         )
+
+    def robot_plan(self, start: list[FloatArray], width: list[float],
+                   objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
+        T0 = start[0]
+        c, s = objects["cup"], objects["saucer"]
+        cup_xy, saucer_xy = c[:2, 3], s[:2, 3]
+        delta = handle_turn(c)
+        _, a_g, a_p = headings(T0[:2, 3], c, delta)  # share the turn between grasp and place
+        pitch = 1.0
+        look_g = np.array([-np.sin(a_g), np.cos(a_g), 0.0])
+        look_p = np.array([-np.sin(a_p), np.cos(a_p), 0.0])
+        top = np.array([*cup_xy, GRASP_Z])
+        pre = top - 0.05 * look_g + np.array([0.0, 0.0, 0.07])
+        lift = top + np.array([0.0, 0.0, 0.1])
+        over = np.array([*saucer_xy, PLACE_Z + 0.08])
+        place = np.array([*saucer_xy, PLACE_Z])
+        retreat = place - 0.08 * look_p + np.array([0.0, 0.0, 0.12])
+        mid = 0.5 * (lift + over)
+        carry = 0.5 * robot_travel(lift, over) + 0.3 * abs(delta)
+        keys = [
+            PoseKey(T0, width[0], hold=0.1),
+            key(pre, a_g, pitch, W_OPEN, duration=robot_travel(T0[:3, 3], pre), hold=0.1),
+            key(top, a_g, pitch, W_OPEN, duration=0.9, hold=0.1),
+            key(top, a_g, pitch, W_GRIP, duration=0.5, hold=0.2),
+            key(lift, a_g, pitch - 0.1, W_GRIP, duration=0.8),
+            key(mid, a_g + 0.5 * delta, pitch - 0.1, W_GRIP, duration=carry),
+            key(over, a_p, pitch - 0.1, W_GRIP, duration=carry, hold=0.1),
+            key(place, a_p, pitch, W_GRIP, duration=0.8, hold=0.2),
+            key(place, a_p, pitch, W_OPEN, duration=0.5, hold=0.1),
+            key(retreat, a_p, 0.7, W_OPEN, duration=0.9, hold=0.3),
+        ]
+        return [pose_plan(keys)]
+
+    def check(self, end: EpisodeEnd) -> TaskOutcome:
+        c, s = end.objects["cup"], end.objects["saucer"]
+        tilt = float(np.arccos(np.clip(c[2, 2], -1.0, 1.0)))
+        off = float(np.linalg.norm(c[:2, 3] - s[:2, 3]))
+        on_saucer = off < SAUCER_RADIUS - CUP_RADIUS + 0.012 and s[2, 3] + 0.005 < c[2, 3] < s[2, 3] + 0.03
+        handle = wrap(yaw_of(c) - HANDLE_GOAL_YAW)
+        checks = {"released": "cup" not in end.held, "upright": tilt < UPRIGHT_TOL, "on the saucer": on_saucer,
+                  "handle left": abs(handle) < HANDLE_TOL}
+        return outcome(checks, f"tilt {np.degrees(tilt):.1f} deg, {off * 1000:.0f} mm from the saucer centre, "
+                               f"handle {np.degrees(handle):+.1f} deg from the left")

@@ -23,7 +23,7 @@ from umi_ops import se3
 from umi_ops.sim import textures
 from umi_ops.sim.motion import DenseTrajectory, PoseKey, hand_noise, orientation, pose_plan
 from umi_ops.sim.scene import SceneAssets, vec
-from umi_ops.sim.tasks.base import Attachment, DemoPlan, FloatArray
+from umi_ops.sim.tasks.base import Attachment, DemoPlan, EpisodeEnd, FloatArray, TaskOutcome
 from umi_ops.sim.tasks.common import travel_time
 
 GRAVITY = 9.81
@@ -209,3 +209,16 @@ class DynamicToss:
         attachments = [Attachment(OBJECTS[k], 0, t_on, t_off, release_velocity=True) for k, t_on, t_off in rel]
         return DemoPlan(trajectories=[traj], initial_objects=objects, attachments=attachments,
                         info={"release_z": params.release_z, "n_objects": N_OBJECTS})
+
+    def robot_plan(self, start: list[FloatArray], width: list[float], objects: dict[str, FloatArray],
+                   params: TossParams | None = None) -> list[DenseTrajectory]:
+        keys, releases = toss_keys(start[0], width[0], [objects[n] for n in OBJECTS], params or TossParams())
+        return [toss_motion(keys, releases)]
+
+    def check(self, end: EpisodeEnd) -> TaskOutcome:
+        """Per cube: in its bin; the episode succeeds when every cube is."""
+        objects = dict(end.objects)
+        inside = objects_in_bins(objects)
+        where = ", ".join(f"{name} {'in' if ok else 'not in'} its bin at {np.round(objects[name][:3, 3], 2).tolist()}"
+                          for name, ok in zip(OBJECTS, inside, strict=True))
+        return TaskOutcome(all(inside), len(inside), sum(inside), where)
