@@ -318,17 +318,18 @@ def results_table(rows: list[dict[str, Any]]) -> pa.Table:
 
 
 def success_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (robot, task, policy, latency matching, speed): episodes, success and objects (percent)."""
+    """One row per (robot, task, policy, latency matching, speed): success first (percent, count, episodes),
+    objects (percent), then the settings (so a narrow table shows the outcome)."""
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((r["robot"], r["task"], r["policy"], r["latency_matching"], r["speed"]), []).append(r)
     out = []
     for (robot, task, policy, lm, speed), rs in groups.items():
         ot, os_ = sum(r["objects_total"] for r in rs), sum(r["objects_success"] for r in rs)
-        out.append({"robot": robot, "task": task, "policy": policy, "latency_matching": bool(lm),
-                    "speed": float(speed), "episodes": len(rs), "successes": sum(bool(r["success"]) for r in rs),
-                    "success_pct": round(100.0 * sum(bool(r["success"]) for r in rs) / len(rs), 1),
-                    "objects_pct": round(100.0 * os_ / max(ot, 1), 1)})
+        n_ok = sum(bool(r["success"]) for r in rs)
+        out.append({"robot": robot, "success_pct": round(100.0 * n_ok / len(rs), 1), "successes": n_ok,
+                    "episodes": len(rs), "objects_pct": round(100.0 * os_ / max(ot, 1), 1),
+                    "latency_matching": bool(lm), "speed": float(speed), "task": task, "policy": policy})
     return out
 
 

@@ -463,7 +463,7 @@ def rollover_export(tmp_path_factory: pytest.TempPathFactory) -> Export:
     return ex
 
 
-@pytest.fixture(params=["pipeline", "rollover"])
+@pytest.fixture(params=[pytest.param("pipeline", marks=pytest.mark.render), "rollover"])
 def export(request: pytest.FixtureRequest) -> Export:
     ex: Export = request.getfixturevalue(f"{request.param}_export")
     return ex

@@ -157,6 +157,7 @@ class RecordingRunner(LearnedRunner):
         return recorded, duration
 
 
+@pytest.mark.slow
 def test_learned_episode(checkpoint: Path, calibration: LatencyCalibration) -> None:
     runner = RecordingRunner(checkpoint, seed=7)
     assert runner.name == f"learned:{checkpoint.name}" and runner.needs_images

@@ -200,6 +200,7 @@ def test_errors_name_the_cause(tmp_path: Path, data: tuple[Path, dict[str, np.nd
         select_episodes(eps.drop_columns(["feasible_ur5e"]), "ur5e")
 
 
+@pytest.mark.e2e
 def test_replay_cli_good_succeeds_corrupted_fail(data: tuple[Path, dict[str, np.ndarray]], tmp_path: Path) -> None:
     from pipelines.cli import app
 

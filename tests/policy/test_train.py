@@ -88,6 +88,7 @@ def test_few_steps_write_a_loadable_checkpoint(single: Path, bimanual: Path, tmp
                        state["ema.unet.final.1.weight"])
 
 
+@pytest.mark.slow
 def test_overfits_a_tiny_dataset(tmp_path: Path) -> None:
     """Six samples, no augmentation: the diffusion loss (mean of 10 steps) falls at least 10x. A one-level
     U-Net: Diffusion Policy's multi-level net routes the output through the coarsest level (its first

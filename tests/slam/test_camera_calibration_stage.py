@@ -6,11 +6,13 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from umi_ops.camera.fisheye import UMI_HERO9_2_7K
 from umi_ops.slam.stage import calibrate_scene_camera, calibrated_camera, load_imu_alignment
 
 
+@pytest.mark.render
 def test_scene_calibration_folder(tmp_path: Path) -> None:
     from umi_ops.sim.calibration_video import CalibrationVideoConfig, record_calibration_video
 
