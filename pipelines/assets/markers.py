@@ -3,7 +3,7 @@
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-from dagster import AssetExecutionContext, Output, asset
+from dagster import AssetExecutionContext, Failure, MetadataValue, Output, asset
 
 from pipelines.metadata import markdown_counts, picture, table_metadata
 from pipelines.partitions import scenes_partitions
@@ -41,9 +41,7 @@ def gripper_calibration(
     from umi_ops.markers.stage import calibrate_scene, scene_marker_picture
 
     scene = context.partition_key
-    earlier_files = sorted((umi.path / "artifacts" / "gripper_calibration").glob("*/gripper_calibrations.parquet"))
-    earlier_files = [p for p in earlier_files if p.parent.name != scene]
-    earlier = pa.concat_tables([pq.read_table(p) for p in earlier_files]) if earlier_files else None
+    earlier, sources = _declared_calibrations(umi, scene)
     out = calibrate_scene(scene, video_timestamps["videos"], tag_detections, video_timestamps["frames"],
                           earlier=earlier)
     cals = out["gripper_calibrations"]
@@ -57,6 +55,7 @@ def gripper_calibration(
                                         title=f"scene {scene}: finger and table tags, demo widths")
     return Output(out, metadata={
         "scene": scene,
+        "calibration_from": MetadataValue.json(sources),
         **picture("picture_preview", picture_path, umi.path),
         **table_metadata("gripper_calibrations", cals),
         **table_metadata("widths", out["widths"]),
@@ -65,3 +64,24 @@ def gripper_calibration(
             f"scene {scene}: demo frame widths", [(s, str(states.count(s))) for s in sorted(set(states))],
             ("state", "frames")),
     })
+
+
+def _declared_calibrations(umi: UmiData, scene: str) -> tuple[pa.Table | None, list[str]]:
+    """The gripper calibrations of the scenes ``scene``'s manifest names (``gripper_calibration_from``): the only
+    other scenes a gripper without its own calibration video may borrow from, so a scene's widths depend on its
+    declared inputs only, never on which scenes happened to run before."""
+    from umi_ops.ingest.roles import ManifestError, calibration_sources
+
+    try:
+        sources = calibration_sources(umi.scene_dir(scene))
+    except ManifestError as e:
+        raise Failure(description=str(e)) from None
+    tables = []
+    for src in sources:
+        path = umi.path / "artifacts" / "gripper_calibration" / src / "gripper_calibrations.parquet"
+        if src == scene or not path.is_file():
+            raise Failure(description=f"scene {scene}: its manifest.yaml borrows the gripper calibration of scene "
+                                      f"{src!r}, which has none ({path} is missing): materialize "
+                                      f"gripper_calibration for {src!r} first, or correct gripper_calibration_from")
+        tables.append(pq.read_table(path))
+    return (pa.concat_tables(tables) if tables else None), sources

@@ -236,7 +236,9 @@ def test_scene_without_mapping_and_calibration_and_two_cameras_with_one_serial(
     _, m = query(root, "SELECT reason FROM scene_maps")
     assert "no usable mapping video" in m[0][0] and "GH010003.MP4" in m[0][0]
     _, cal = query(root, "SELECT status, reason FROM gripper_calibrations")
-    assert cal == [("error", "no gripper calibration video of gripper 0")]
+    want = ("no gripper calibration video of gripper 0; or name a scene whose calibration of this gripper to use "
+            "in manifest.yaml (gripper_calibration_from)")
+    assert cal == [("error", want)]
     (ep,) = _episodes(root, "GH010003")
     assert not ep["valid"] and "no frame localized (the scene has no map" in ep["reject_reason"]
     assert hostile.sha256s(raw) == before

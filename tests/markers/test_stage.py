@@ -51,3 +51,43 @@ def test_no_calibration_video_falls_back_to_an_earlier_scene(staged) -> None:
     assert row["scene"] == "later"
     assert "measured" in set(helped["widths"].column("width_state").to_pylist())
     assert isinstance(helped["widths"], pa.Table)
+
+
+def test_a_scene_borrows_only_the_calibration_its_manifest_declares(staged, tmp_path) -> None:
+    """issue M: gripper_calibration used to glob every other scene's calibration, so a scene's widths depended on
+    which scenes had run before it. Now another scene's calibration is used only when the manifest names it, and
+    the asset's output is the same before and after an undeclared scene ran."""
+    from dagster import Failure, build_asset_context
+
+    from pipelines.assets.markers import gripper_calibration
+    from pipelines.resources import UmiData
+    from umi_ops.artifacts import write_artifact
+
+    res, dets = staged
+    no_calib = res.videos.filter(pc.not_equal(res.videos["role"], "gripper_calibration"))
+    upstream = {"videos": no_calib, "frames": res.frames, "imu": res.imu}
+    root = tmp_path / "data"
+    (root / "sessions" / "later").mkdir(parents=True)
+    umi = UmiData(root=str(root))
+
+    def run(scene: str, videos: dict[str, pa.Table]) -> dict[str, pa.Table]:
+        out = gripper_calibration(build_asset_context(partition_key=scene, resources={"umi": umi}),
+                                  video_timestamps=videos, tag_detections=dets)
+        return out.value
+
+    alone = run("later", upstream)
+    # another scene with a calibration of the same gripper runs (and writes its artifacts) ...
+    (root / "sessions" / "markers").mkdir(parents=True)
+    write_artifact(root, "gripper_calibration", "markers",
+                   run("markers", {"videos": res.videos, "frames": res.frames, "imu": res.imu}))
+    after = run("later", upstream)
+    for name in ("gripper_calibrations", "widths"):
+        assert after[name].equals(alone[name]), f"{name} changed because an undeclared scene ran"
+    assert alone["gripper_calibrations"]["status"].to_pylist() == ["error"]
+    # ... and is used once the manifest declares it.
+    (root / "sessions" / "later" / "manifest.yaml").write_text("gripper_calibration_from: markers\n")
+    row = run("later", upstream)["gripper_calibrations"].to_pylist()[0]
+    assert row["status"] == "ok" and "using the calibration of scene markers" in row["reason"]
+    (root / "sessions" / "later" / "manifest.yaml").write_text("gripper_calibration_from: [nowhere]\n")
+    with pytest.raises(Failure, match="scene 'nowhere', which has none"):
+        run("later", upstream)

@@ -59,13 +59,17 @@ Rules (:func:`assign_roles`), applied to the videos whose status is ``ok``:
 Manifest (:func:`load_manifest`): ``<scene_dir>/manifest.yaml`` overrides the guesses::
 
     task: put the cup on the saucer with its handle to the left
+    gripper_calibration_from: [2024-05-01_kitchen]
     videos:
       GH010001.MP4: {role: mapping, gripper_id: 0}
       GH010002.MP4: {role: gripper_calibration}
       GH010003.MP4: {gripper_id: 1}
 
 ``task`` (optional) is the instruction the scene's demonstrations carry out, stored with the
-training datasets built from it (:func:`umi_ops.scenes.scene_task`). Keys of ``videos`` are file names of ``raw_videos/``; each entry may give ``role`` (one of :data:`ROLES`)
+training datasets built from it (:func:`umi_ops.scenes.scene_task`). ``gripper_calibration_from``
+(optional, a scene name or a list of them) names the scenes whose gripper calibrations a gripper without a
+calibration video of its own in this scene may use (the newest ok one of the same finger tags): a declared
+input, so a scene's widths never depend on which other scenes happen to have run. Keys of ``videos`` are file names of ``raw_videos/``; each entry may give ``role`` (one of :data:`ROLES`)
 and/or ``gripper_id`` (int >= 0, or null for unknown). An overridden value says "manifest"
 in ``role_reason``. A serial with a manifest mapping video gets no guessed one. The manifest
 applies to usable videos only (it cannot make a broken file ``ok``); entries naming files
@@ -443,9 +447,15 @@ def _manifest_entries(manifest: Mapping[str, Any] | None, where: str = "manifest
         return {}
     if not isinstance(manifest, Mapping):
         raise ManifestError(f"{where}: expected a mapping with a 'videos' key, got {type(manifest).__name__}")
-    unknown = set(manifest) - {"videos", "task"}
+    unknown = set(manifest) - {"videos", "task", "gripper_calibration_from"}
     if unknown:
-        raise ManifestError(f"{where}: unknown top-level keys {sorted(unknown)} (expected 'videos' and 'task')")
+        raise ManifestError(f"{where}: unknown top-level keys {sorted(unknown)} (expected 'videos', 'task' and "
+                            "'gripper_calibration_from')")
+    sources = manifest.get("gripper_calibration_from")
+    if sources is not None and not (isinstance(sources, str) and sources.strip() or isinstance(sources, list) and all(
+            isinstance(x, str) and x.strip() for x in sources)):
+        raise ManifestError(f"{where}: 'gripper_calibration_from' must be a scene name or a list of scene names, "
+                            f"got {sources!r}")
     task = manifest.get("task")
     if task is not None and (not isinstance(task, str) or not task.strip()):
         raise ManifestError(f"{where}: 'task' must be a non-empty text, got {task!r}")
@@ -727,3 +737,11 @@ def assign_roles(
                            f"(scene has cameras {', '.join(cameras)})")
                 d.reasons.append("rejected: no overlapping video from the other camera")
     return out
+
+
+def calibration_sources(scene_dir: str | Path) -> list[str]:
+    """The scenes ``scene_dir``'s manifest lets its grippers borrow a calibration from (``gripper_calibration_from``;
+    none without a manifest or the key). Raises :class:`ManifestError` for an invalid manifest."""
+    manifest = load_manifest(scene_dir) or {}
+    sources = manifest.get("gripper_calibration_from") or []
+    return [sources.strip()] if isinstance(sources, str) else [str(x).strip() for x in sources]

@@ -104,9 +104,9 @@ def calibrate_scene(
     """``gripper_calibrations`` (one row per gripper seen in the scene) and ``widths`` (per demo frame).
 
     A gripper without a usable calibration video in this scene falls back to the newest ok
-    calibration of the same gripper (same finger tag ids) in ``earlier`` (other scenes'
-    ``gripper_calibrations`` rows), saying so in ``reason``; without one its demo widths are
-    ``unknown``, never invented.
+    calibration of the same gripper (same finger tag ids) in ``earlier`` (the ``gripper_calibrations`` rows of
+    the scenes the manifest declares, ``gripper_calibration_from``), saying so in ``reason``; without one its
+    demo widths are ``unknown``, never invented.
     """
     tags = tags or TagConfig()
     rows = [r for r in videos.to_pylist() if r["status"] in USABLE and r["gripper_id"] is not None]
@@ -136,6 +136,9 @@ def calibrate_scene(
             cals[g] = replace(fallback, scene=scene, reason=f"{why}; using the calibration of scene "
                                                           f"{fallback.scene} (same finger tags {tag_ids})")
         else:
+            if earlier is None:
+                why += ("; or name a scene whose calibration of this gripper to use in manifest.yaml "
+                        "(gripper_calibration_from)")
             serial = next((r["camera_serial"] for r in rows if int(r["gripper_id"]) == g), None)
             cals[g] = GripperCalibration(scene, g, serial, None, tag_ids[0], tag_ids[1], None, None, None, None,
                                          None, None, 0, "error", why)
