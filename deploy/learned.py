@@ -20,10 +20,9 @@ representation; the controller spaces its steps ``policy_dt / speed`` apart (the
 its own: :func:`deploy.evaluation.controller_config`) and runs ``n_action_steps`` of them between inferences
 unless the rollout gives ``steps_per_inference`` (at most the action horizon ``Ta``).
 
-The source video size is not recorded in ``dataset_info.json`` nor in the checkpoint: it is read from the
-data root's ``videos`` tables (``artifacts/video_timestamps/<scene>/videos.parquet``, demo videos of the
-dataset's scenes), else from virtual sessions' ``sessions/<scene>/ground_truth/session.json``; give
-``wrist_size`` to override.
+Everything the runner knows of the data comes from the checkpoint's ``config.json`` and the training dataset's
+``dataset_info.json`` (step rate, crop, mirror swap, image codec, the source video size, the virtual room), never
+from the data root around them; give ``wrist_size`` or ``scene_seed`` to override.
 """
 
 from __future__ import annotations
@@ -34,7 +33,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 import torch
 from numpy.typing import NDArray
 
@@ -55,89 +53,29 @@ Image = NDArray[np.uint8]
 DATASET_INFO = "dataset_info.json"
 
 
-def _data_root(dataset_dir: Path) -> Path | None:
-    """The data root above a dataset folder: the first ancestor holding ``artifacts/video_timestamps``
-    (``$UMI_DATA/artifacts/training_dataset/<name>`` -> ``$UMI_DATA``) or ``sessions``."""
-    for p in (dataset_dir, *dataset_dir.parents):
-        if (p / "artifacts" / "video_timestamps").is_dir() or (p / "sessions").is_dir():
-            return p
-    return None
-
-
-def _dataset_scenes(dataset_dir: Path, info: dict[str, Any]) -> list[str]:
-    eps = dataset_dir / "episodes.parquet"
-    scenes: set[str] = set()
-    if eps.is_file():
-        scenes = {str(s) for s in pq.read_table(eps, columns=["scene"]).column("scene").to_pylist() if s}
-    if not scenes:  # episode ids are "<scene>/<demo>-<k>"
-        scenes = {str(e).split("/")[0] for e in info.get("episode_ids", []) if "/" in str(e)}
-    return sorted(scenes)
-
-
 def source_video_size(dataset_dir: Path | str, info: dict[str, Any] | None = None) -> tuple[int, int]:
-    """(width, height) of the demo videos a training dataset's images were cropped from.
-
-    Read from the data root's ``videos`` tables (demo videos of the dataset's scenes), else from virtual
-    sessions' manifests (``resolution``). Raises ValueError when nothing says, or when the videos differ
-    in size (one simulated wrist camera cannot reproduce two)."""
+    """(width, height) of the demo videos a training dataset's images were cropped from: its
+    ``dataset_info.json``'s ``source_video_size`` (written by :func:`umi_ops.datasets.build_dataset`). Raises
+    ValueError when it is not recorded (a dataset built before it was, or from videos of several sizes)."""
     dataset_dir = Path(dataset_dir)
     if info is None:
         info = json.loads((dataset_dir / DATASET_INFO).read_text())
-    root = _data_root(dataset_dir.resolve())
-    scenes = _dataset_scenes(dataset_dir, info)
-    looked: list[str] = []
-    sizes: dict[tuple[int, int], str] = {}
-    if root is not None:
-        for scene in scenes:
-            table = root / "artifacts" / "video_timestamps" / scene / "videos.parquet"
-            manifest = root / "sessions" / scene / "ground_truth" / "session.json"
-            looked += [str(table), str(manifest)]
-            found: set[tuple[int, int]] = set()
-            if table.is_file():
-                t = pq.read_table(table, columns=["role", "width", "height"]).to_pylist()
-                found = {(int(r["width"]), int(r["height"])) for r in t
-                         if r["role"] == "demo" and r["width"] and r["height"]}
-            if not found and manifest.is_file():
-                res = json.loads(manifest.read_text()).get("resolution")
-                if res:
-                    found = {(int(res[0]), int(res[1]))}
-            for s in found:
-                sizes.setdefault(s, scene)
-    if len(sizes) == 1:
-        return next(iter(sizes))
-    if sizes:
-        seen = ", ".join(f"{w}x{h} in {sc}" for (w, h), sc in sizes.items())
-        raise ValueError(f"{dataset_dir}: the demo videos differ in size ({seen}); one wrist camera size cannot "
-                         "match them all: give wrist_size")
-    where = ", ".join(looked) if looked else (f"no data root above {dataset_dir} (a folder with "
-                                              "artifacts/video_timestamps or sessions)" if root is None
-                                              else f"no scene listed in {dataset_dir / 'episodes.parquet'}")
-    raise ValueError(f"{dataset_dir}: the source video size is not recorded in {DATASET_INFO}, and no demo video "
-                     f"size was found ({where}); give wrist_size=(width, height)")
+    size = info.get("source_video_size")
+    if not size:
+        raise ValueError(f"{dataset_dir}: the source video size is not recorded in {DATASET_INFO} (videos of several "
+                         "sizes, or a dataset built before it was recorded: rebuild it with `umi dataset`); give "
+                         "wrist_size=(width, height)")
+    return int(size[0]), int(size[1])
 
 
 def source_scene_seed(dataset_dir: Path | str, info: dict[str, Any] | None = None) -> int | None:
-    """The seed of the virtual room the dataset's demonstrations were recorded in (``seed`` of
-    ``sessions/<scene>/ground_truth/session.json``), so that a simulated deployment happens in the same
-    room (textures, furniture, cup) as the demonstrations; None when no scene of the dataset is a virtual
-    session. Raises ValueError when its virtual scenes come from several rooms (give ``scene_seed``)."""
-    dataset_dir = Path(dataset_dir)
+    """The virtual room the dataset's demonstrations were recorded in (``config.scene_seed`` of its
+    ``dataset_info.json``, :func:`umi_ops.scenes.virtual_room_seed` at build time), so that a simulated deployment
+    happens in the same room (textures, furniture, cup) as the demonstrations; None when it records none."""
     if info is None:
-        info = json.loads((dataset_dir / DATASET_INFO).read_text())
-    root = _data_root(dataset_dir.resolve())
-    if root is None:
-        return None
-    seeds: dict[int, str] = {}
-    for scene in _dataset_scenes(dataset_dir, info):
-        manifest = root / "sessions" / scene / "ground_truth" / "session.json"
-        if manifest.is_file():
-            seed = json.loads(manifest.read_text()).get("seed")
-            if seed is not None:
-                seeds.setdefault(int(seed), scene)
-    if len(seeds) > 1:
-        rooms = ", ".join(f"seed {k} ({v})" for k, v in seeds.items())
-        raise ValueError(f"{dataset_dir}: the virtual scenes come from several rooms ({rooms}); give scene_seed")
-    return next(iter(seeds)) if seeds else None
+        info = json.loads((Path(dataset_dir) / DATASET_INFO).read_text())
+    seed = (info.get("config") or {}).get("scene_seed")
+    return None if seed is None else int(seed)
 
 
 class LearnedPolicy:

@@ -109,3 +109,21 @@ def dataset_task(root: Path | str, scenes: list[str]) -> str:
         if t not in texts:
             texts.append(t)
     return "; ".join(texts)
+
+
+def virtual_room_seed(root: Path | str, scenes: list[str]) -> int | None:
+    """The seed of the virtual room ``scenes`` (under ``root/sessions``) were recorded in (``seed`` of their
+    ``ground_truth/session.json``), so a simulated deployment of a policy trained on them happens in the same room
+    (textures, furniture, cup); None when none is a virtual session. Raises ValueError when they come from several
+    rooms (a deployment must then be given its room)."""
+    seeds: dict[int, str] = {}
+    for scene in sorted(set(scenes)):
+        manifest = Path(root) / "sessions" / scene / "ground_truth" / "session.json"
+        if manifest.is_file():
+            seed = json.loads(manifest.read_text()).get("seed")
+            if seed is not None:
+                seeds.setdefault(int(seed), scene)
+    if len(seeds) > 1:
+        rooms = ", ".join(f"seed {k} ({v})" for k, v in seeds.items())
+        raise ValueError(f"the virtual scenes come from several rooms ({rooms})")
+    return next(iter(seeds)) if seeds else None

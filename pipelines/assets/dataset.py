@@ -42,7 +42,7 @@ def training_dataset(context: AssetExecutionContext, config: DatasetConfig, umi:
     from umi_ops.catalog import select_episodes
     from umi_ops.datasets import DatasetConfig as BuildConfig
     from umi_ops.datasets import build_dataset
-    from umi_ops.scenes import dataset_task
+    from umi_ops.scenes import dataset_task, virtual_room_seed
 
     sel = select_episodes(umi.path, scenes=config.scenes, where=config.where)
     context.log.info(f"{sel.episodes.num_rows} episodes selected ({sel.sql})")
@@ -50,8 +50,14 @@ def training_dataset(context: AssetExecutionContext, config: DatasetConfig, umi:
         raise Failure(description=f"no valid episode matches the selection: {sel.sql}; "
                                   "see `umi sql \"SELECT scene, valid, reject_reason FROM episodes\"`")
     out_dir = Path(umi.path) / "artifacts" / "training_dataset" / config.name
+    scenes = sel.episodes.column("scene").to_pylist()
+    try:
+        room = virtual_room_seed(umi.path, scenes)
+    except ValueError as e:
+        context.log.warning(f"{e}: the dataset records no room; a simulated deployment must be given one")
+        room = None
     build = BuildConfig(image_width=config.image_size, image_height=config.image_size, mirror_swap=config.mirror_swap,
-                        task=config.task or dataset_task(Path(umi.path), sel.episodes.column("scene").to_pylist()))
+                        task=config.task or dataset_task(Path(umi.path), scenes), scene_seed=room)
     info = build_dataset(sel.episodes, sel.steps, sel.videos, out_dir, build,
                          progress=lambda d, n: context.log.info(f"dataset: {d}/{n} episodes"))
     per_scene: dict[str, int] = {}

@@ -3,6 +3,7 @@ through the latency-matched controller; the model sees the dataset's images and 
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
@@ -163,7 +164,7 @@ def test_learned_episode(checkpoint: Path, calibration: LatencyCalibration) -> N
     assert runner.name == f"learned:{checkpoint.name}" and runner.needs_images
     assert runner.obs_horizon == 2 and runner.obs_dt == runner.policy_dt == pytest.approx(1.0 / FPS)
     assert (runner.action_horizon, runner.steps_per_inference) == (8, 6)  # the checkpoint's Ta and n_action_steps
-    assert runner.wrist_size == SOURCE  # found in the data root's videos table
+    assert runner.wrist_size == SOURCE  # recorded in the dataset's dataset_info.json
     res = run_episode(ROLLOUT, 0, [calibration], runner)
 
     row = res.row
@@ -229,7 +230,9 @@ def test_missing_source_size_says_so(checkpoint: Path, tmp_path: Path) -> None:
     ds = checkpoint.parent.parent / "artifacts" / "training_dataset" / "tiny"
     moved = tmp_path / "dataset"
     moved.mkdir()
-    (moved / "dataset_info.json").write_bytes((ds / "dataset_info.json").read_bytes())
+    info = json.loads((ds / "dataset_info.json").read_text())
+    assert info["source_video_size"] == list(SOURCE)  # recorded at build time: deploy reads nothing else
+    (moved / "dataset_info.json").write_text(json.dumps({k: v for k, v in info.items() if k != "source_video_size"}))
     with pytest.raises(ValueError, match="source video size is not recorded"):
         LearnedRunner(checkpoint, dataset_dir=moved)
     assert LearnedRunner(checkpoint, dataset_dir=moved, wrist_size=(320, 240)).wrist_size == (320, 240)
@@ -238,21 +241,21 @@ def test_missing_source_size_says_so(checkpoint: Path, tmp_path: Path) -> None:
 def test_the_room_is_the_one_the_demonstrations_were_recorded_in(tmp_path: Path) -> None:
     from deploy.evaluation import ScriptedRunner, world_seed
     from deploy.learned import source_scene_seed
+    from umi_ops.scenes import virtual_room_seed
 
     root = tmp_path / "data"
-    ds = root / "artifacts" / "training_dataset" / "d"
-    ds.mkdir(parents=True)
-    (ds / "dataset_info.json").write_text("{}")
-    pq.write_table(pa.table({"scene": ["a", "a", "b"]}), ds / "episodes.parquet")
-    assert source_scene_seed(ds) is None  # no virtual session: nothing says which room
+    assert virtual_room_seed(root, ["a", "b"]) is None  # no virtual session: nothing says which room
     for scene, seed in (("a", 7), ("b", 7)):
         gt = root / "sessions" / scene / "ground_truth"
         gt.mkdir(parents=True)
         (gt / "session.json").write_text(f'{{"seed": {seed}}}')
-    assert source_scene_seed(ds) == 7
+    assert virtual_room_seed(root, ["a", "a", "b"]) == 7
     (root / "sessions" / "b" / "ground_truth" / "session.json").write_text('{"seed": 8}')
     with pytest.raises(ValueError, match="several rooms"):
-        source_scene_seed(ds)
+        virtual_room_seed(root, ["a", "b"])
+    # deploy reads the room the dataset recorded, nothing around it
+    assert source_scene_seed(tmp_path, {"config": {"scene_seed": 7}}) == 7
+    assert source_scene_seed(tmp_path, {"config": {"scene_seed": None}}) is None
 
     runner = ScriptedRunner()
     assert world_seed(RolloutConfig(seed=3), runner) == 3  # no room of its own: the run's seed

@@ -36,6 +36,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import av
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -69,6 +70,7 @@ class _Plan:
     cols: dict[str, NDArray[Any]]  # sorted by episode_id, step_idx, robot_idx; video_id as codes
     video_names: list[str]  # video_id code -> video_id
     video_paths: dict[str, Path]
+    source_video_size: tuple[int, int] | None = None  # (width, height) of every video used; None if they differ
 
 
 def _require(table: pa.Table, name: str, columns: tuple[str, ...] | list[str]) -> None:
@@ -151,7 +153,24 @@ def _plan(episodes: pa.Table, steps: pa.Table, videos: pa.Table, cfg: DatasetCon
         if not p.is_file():
             raise VideoReadError(f"{p}: video file of {vid!r} not found")
         video_paths[vid] = p
-    return _Plan(ids, scenes, rows, n_robots, fps, cols, video_names, video_paths)
+    return _Plan(ids, scenes, rows, n_robots, fps, cols, video_names, video_paths,
+                 _source_size(videos, set(video_paths)))
+
+
+def _source_size(videos: pa.Table, used: set[str]) -> tuple[int, int] | None:
+    """(width, height) shared by the ``used`` videos (from the table's ``width``/``height``, else read from the
+    files' streams); None when they differ."""
+    if {"width", "height"} <= set(videos.column_names):
+        rows = [r for r in videos.select(["video_id", "width", "height"]).to_pylist() if str(r["video_id"]) in used]
+        sizes = {(int(r["width"]), int(r["height"])) for r in rows if r["width"] and r["height"]}
+    else:
+        sizes = set()
+        paths = dict(zip(videos.column("video_id").to_pylist(), videos.column("path").to_pylist(), strict=True))
+        for vid in sorted(used):
+            with av.open(str(paths[vid])) as c:
+                s = c.streams.video[0]
+                sizes.add((int(s.width), int(s.height)))
+    return next(iter(sizes)) if len(sizes) == 1 else None
 
 
 def _fps(dt_ns: NDArray[np.int64], fixed: int | None) -> int:
@@ -312,7 +331,8 @@ def _write(plan: _Plan, root: Path, cfg: DatasetConfig, progress: Progress | Non
     for i in range(R):
         features[f"camera{i}_rgb"] = {"dtype": "uint8", "shape": [*hw, 3]}
     info = DatasetInfo(n_episodes=len(plan.rows), n_frames=total, fps=plan.fps, n_robots=R, image_size=hw,
-                       features=features, paths=paths, config=cfg, episode_ids=list(plan.episode_ids))
+                       features=features, paths=paths, config=cfg, episode_ids=list(plan.episode_ids),
+                       source_video_size=plan.source_video_size)
     rel = replace(info, paths={k: p.relative_to(root) for k, p in paths.items()})
     (root / "dataset_info.json").write_text(rel.to_json())
     return info

@@ -34,6 +34,9 @@ class DatasetConfig:
     fps: int | None = None
     task: str = "demonstration"
     robot_type: str | None = "umi_gripper"
+    # The virtual room (``ground_truth/session.json`` seed) the demonstrations were recorded in, so a simulated
+    # deployment happens there (None: real or mixed scenes). Recorded in dataset_info.json for deploy.
+    scene_seed: int | None = None
     # UMI zarr replay buffer
     zarr_image_codec: ZarrImageCodec = "jpeg"
     jpeg_quality: int = 95
@@ -82,9 +85,10 @@ class DatasetConfig:
 
 @dataclass
 class DatasetInfo:
-    """What a build wrote. ``features``: per UMI stream name (``robot0_eef_pos``, ``camera0_rgb``, ...)
-    its ``dtype`` and per-step ``shape``; ``paths``: ``root``, ``zarr``, ``lerobot``, ``stats``,
-    ``episodes`` (those written)."""
+    """What a build wrote (``dataset_info.json``). ``features``: per UMI stream name (``robot0_eef_pos``,
+    ``camera0_rgb``, ...) its ``dtype`` and per-step ``shape``; ``paths``: ``root``, ``zarr``, ``lerobot``,
+    ``stats``, ``episodes`` (those written). With ``fps``, ``config.scene_seed`` and ``source_video_size`` it holds
+    everything a deployment needs to know of the data (``deploy.learned``)."""
 
     n_episodes: int
     n_frames: int
@@ -96,6 +100,9 @@ class DatasetInfo:
     config: DatasetConfig
     seconds: float = 0.0
     episode_ids: list[str] = field(default_factory=list)
+    #: (width, height) of the demo videos the images were cropped from (None: they differ); what a deployed
+    #: policy's wrist camera must deliver
+    source_video_size: tuple[int, int] | None = None
 
     def to_json(self) -> str:
         d = asdict(self)
