@@ -208,3 +208,10 @@ def replay_command(
     if out is not None:
         path = write_table_atomic(replay_table(report.rows), Path(out) / "results.parquet")
         typer.echo(f"wrote {path}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the deployment commands to ``app`` (``pipelines.cli`` assembles the ``umi`` app)."""
+    app.command("calibrate-latency")(calibrate_latency_command)
+    app.command("deploy")(deploy_command)
+    app.command("replay")(replay_command)

@@ -8,14 +8,14 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from deploy import cli as deploy_cli
 from umi_ops.artifacts import data_root
-from umi_ops.cli import app
+from umi_ops.cli import make_app
 
 if TYPE_CHECKING:
     from umi_ops.policy.train import TrainResult
 
 
-@app.command("run")
 def run(
     scene: Annotated[str | None, typer.Argument(help="Scene folder name under $UMI_DATA/sessions/.")] = None,
     all_scenes: Annotated[bool, typer.Option("--all", help="Every complete scene.")] = False,
@@ -24,13 +24,11 @@ def run(
 ) -> None:
     """Materialize every per-scene asset of SCENE through Dagster, then rebuild the catalog; prints a line per
     stage and per video."""
-    import os
 
     from umi_ops.catalog import format_table, query
     from umi_ops.scenes import is_complete, list_scenes, look
 
     r = data_root(root)
-    os.environ["UMI_DATA"] = str(r.resolve())
     if all_scenes == (scene is not None):
         typer.echo("error: give one SCENE or --all", err=True)
         raise typer.Exit(2)
@@ -51,7 +49,7 @@ def run(
     failed = 0
     for s in scenes:
         typer.echo(f"materializing {s} ...", err=True)
-        res = materialize_scene(s, instance, say=lambda line: typer.echo(line, err=True), verbose=verbose)
+        res = materialize_scene(s, instance, say=lambda line: typer.echo(line, err=True), verbose=verbose, root=r)
         failed += not res.success
         status = "ok" if res.success else f"FAILED ({', '.join(res.failed_steps)})"
         checks = f"; failed checks: {', '.join(res.failed_checks)}" if res.failed_checks else ""
@@ -63,7 +61,6 @@ def run(
     raise typer.Exit(1 if failed else 0)
 
 
-@app.command("dataset")
 def dataset(
     name: Annotated[str, typer.Option(help="Dataset folder under $UMI_DATA/artifacts/training_dataset/.")] = "default",
     scene: Annotated[list[str] | None, typer.Option("--scene", help="A scene to include (repeat; default all).")] = None,
@@ -77,17 +74,15 @@ def dataset(
 ) -> None:
     """Build the training dataset (UMI zarr replay buffer + LeRobot v3) from the catalog's valid episodes."""
     import json
-    import os
 
     r = data_root(root)
-    os.environ["UMI_DATA"] = str(r.resolve())
     if not (r / "catalog.duckdb").exists():
         typer.echo(f"error: {r / 'catalog.duckdb'} does not exist; run `umi run SCENE` first", err=True)
         raise typer.Exit(2)
     from pipelines.run import instance_for, materialize_dataset
 
     cfg = _given(name=name, scenes=list(scene or []), where=where, image_size=image_size, mirror_swap=mirror_swap)
-    res = materialize_dataset(instance_for(r), cfg)
+    res = materialize_dataset(instance_for(r), cfg, root=r)
     if not res.success:
         typer.echo(f"dataset FAILED: {'; '.join(res.failed_steps)} (run {res.run_id})", err=True)
         raise typer.Exit(1)
@@ -97,7 +92,6 @@ def dataset(
                f"-> {out} (run {res.run_id})")
 
 
-@app.command("evaluate")
 def evaluate(
     checkpoint: Annotated[str, typer.Option(help="Checkpoint folder under $UMI_DATA/checkpoints/, or 'scripted'.")]
     = "default",
@@ -113,15 +107,13 @@ def evaluate(
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
 ) -> None:
     """Materialize policy_evaluation through Dagster: the checkpoint on every robot, then the success table."""
-    import os
 
     r = data_root(root)
-    os.environ["UMI_DATA"] = str(r.resolve())
     from pipelines.run import instance_for, materialize_asset_job
 
     cfg = _given(checkpoint=checkpoint, task=task, robots=list(robot) if robot else None, episodes=episodes,
                  latency_matching=False if no_latency_matching else None, seed=seed)
-    res = materialize_asset_job(instance_for(r), "evaluation_job", "policy_evaluation", cfg)
+    res = materialize_asset_job(instance_for(r), "evaluation_job", "policy_evaluation", cfg, root=r)
     if not res.success:
         typer.echo(f"evaluation FAILED: {'; '.join(res.failed_steps)} (run {res.run_id})", err=True)
         raise typer.Exit(1)
@@ -134,7 +126,6 @@ def evaluate(
     typer.echo(f"results, videos and joint-velocity plots in {out} (run {res.run_id})")
 
 
-@app.command("ui")
 def ui(
     port: Annotated[int, typer.Option(help="Port of the web UI.")] = 3000,
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
@@ -171,18 +162,21 @@ def _record_checkpoint(res: "TrainResult", picture: Path) -> None:
         typer.echo(f"recorded in Dagster as a materialization of trained_checkpoint ({res.out_dir.name})")
 
 
-def _register() -> None:
-    from deploy.cli import calibrate_latency_command, deploy_command, replay_command
+def register(app: typer.Typer) -> None:
+    """Add the Dagster-backed commands to ``app``, and record what ``umi train`` trains into the data root as a
+    ``trained_checkpoint`` materialization."""
     from umi_ops.policy.cli import AFTER_TRAIN
 
-    AFTER_TRAIN.append(_record_checkpoint)
+    if _record_checkpoint not in AFTER_TRAIN:
+        AFTER_TRAIN.append(_record_checkpoint)
+    app.command("run")(run)
+    app.command("dataset")(dataset)
+    app.command("evaluate")(evaluate)
+    app.command("ui")(ui)
 
-    app.command("calibrate-latency")(calibrate_latency_command)
-    app.command("deploy")(deploy_command)
-    app.command("replay")(replay_command)
 
-
-_register()
+#: The installed ``umi``: every command, assembled here and only here.
+app = make_app(deploy_cli.register, register)
 
 
 def main() -> None:

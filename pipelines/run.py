@@ -31,8 +31,17 @@ def instance_for(root: Path) -> DagsterInstance:
     cfg = home / "dagster.yaml"
     if not cfg.exists():
         cfg.write_text("telemetry:\n  enabled: false\n")
-    os.environ["DAGSTER_HOME"] = str(home)
-    return DagsterInstance.get()
+    return DagsterInstance.from_config(str(home))
+
+
+def data_config(root: Path | str | None) -> dict[str, Any]:
+    """Run config that points the run's resources (the data root, the Parquet IO manager) at ``root``; empty for
+    None (the resources then read ``$UMI_DATA``). How the CLI hands its ``--data-root`` to Dagster: a resource's
+    config, never the process environment."""
+    if root is None:
+        return {}
+    r = str(Path(root).resolve())
+    return {"resources": {"umi": {"config": {"root": r}}, "parquet_io": {"config": {"root": r}}}}
 
 
 Say = Callable[[str], None]
@@ -99,11 +108,13 @@ def watching(instance: DagsterInstance, run_id: str, label: str, say: Say | None
 
 
 def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = None,
-                      verbose: bool = False) -> SceneRun:
+                      verbose: bool = False, root: Path | None = None) -> SceneRun:
     """Register ``scene`` as a partition if needed, run ``scene_job`` for it, then ``catalog_job``. ``say``
     gets a line per stage and per video as the run goes; Dagster's own log reaches the console only with
-    ``verbose`` (it is always in the run's event log, in the UI)."""
+    ``verbose`` (it is always in the run's event log, in the UI). ``root``: the data root (None: ``$UMI_DATA``)."""
     from pipelines.definitions import defs
+
+    run_config = {**data_config(root), **({} if verbose else QUIET)}
 
     name = scenes_partitions.name or "scenes"
     if scene not in instance.get_dynamic_partitions(name):
@@ -112,8 +123,7 @@ def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = N
     t0 = time.perf_counter()
     with watching(instance, run_id, scene, say):
         result = defs.resolve_job_def("scene_job").execute_in_process(
-            instance=instance, partition_key=scene, raise_on_error=False, run_id=run_id,
-            run_config=None if verbose else QUIET,
+            instance=instance, partition_key=scene, raise_on_error=False, run_id=run_id, run_config=run_config,
         )
     if say is not None:
         say(f"{scene} | scene_job {'done' if result.success else 'FAILED'} in {time.perf_counter() - t0:.0f} s")
@@ -128,18 +138,20 @@ def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = N
         cat_id = make_new_run_id()
         with watching(instance, cat_id, "catalog", say):
             cat = defs.resolve_job_def("catalog_job").execute_in_process(
-                instance=instance, raise_on_error=False, run_id=cat_id, run_config=None if verbose else QUIET)
+                instance=instance, raise_on_error=False, run_id=cat_id, run_config=run_config)
         run.success = cat.success
         run.failed_steps += [e.step_key or "?" for e in cat.all_events if e.is_step_failure]
     return run
 
 
-def materialize_asset_job(instance: DagsterInstance, job: str, asset: str, config: dict[str, object]) -> SceneRun:
-    """Run the unpartitioned ``job`` whose asset ``asset`` takes ``config`` (its Config fields)."""
+def materialize_asset_job(instance: DagsterInstance, job: str, asset: str, config: dict[str, object],
+                          root: Path | None = None) -> SceneRun:
+    """Run the unpartitioned ``job`` whose asset ``asset`` takes ``config`` (its Config fields), on the data root
+    ``root`` (None: ``$UMI_DATA``)."""
     from pipelines.definitions import defs
 
     result = defs.resolve_job_def(job).execute_in_process(
-        instance=instance, raise_on_error=False, run_config={"ops": {asset: {"config": config}}}
+        instance=instance, raise_on_error=False, run_config={**data_config(root), "ops": {asset: {"config": config}}}
     )
     failed = [e.step_key or "?" for e in result.all_events if e.is_step_failure]
     errors = [str(e.event_specific_data.error.message) for e in result.all_events  # type: ignore[union-attr]
@@ -147,6 +159,6 @@ def materialize_asset_job(instance: DagsterInstance, job: str, asset: str, confi
     return SceneRun(asset, result.success, result.run_id, failed + errors)
 
 
-def materialize_dataset(instance: DagsterInstance, config: dict[str, object]) -> SceneRun:
+def materialize_dataset(instance: DagsterInstance, config: dict[str, object], root: Path | None = None) -> SceneRun:
     """Run ``dataset_job`` (the ``training_dataset`` asset) with ``config`` (its DatasetConfig fields)."""
-    return materialize_asset_job(instance, "dataset_job", "training_dataset", config)
+    return materialize_asset_job(instance, "dataset_job", "training_dataset", config, root)

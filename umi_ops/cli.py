@@ -1,7 +1,9 @@
-"""The ``umi`` command (the commands that need no Dagster; ``pipelines.cli`` adds ``umi run``)."""
+"""The library's ``umi`` commands (none needs Dagster): :func:`register` adds them to an app; ``pipelines.cli``
+assembles the installed ``umi`` from them, ``deploy.cli``'s and its own."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -9,16 +11,7 @@ import typer
 
 from umi_ops.artifacts import data_root
 
-app = typer.Typer(help="UMI: hand-held gripper videos to trained, deployed policies.", no_args_is_help=True,
-                  add_completion=False)
 
-
-@app.callback()
-def _root() -> None:
-    """UMI pipeline commands."""
-
-
-@app.command("sql")
 def sql(
     statement: Annotated[str, typer.Argument(help='SQL, e.g. "SELECT role, count(*) FROM videos GROUP BY role".')],
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
@@ -40,7 +33,6 @@ def sql(
     typer.echo(format_table(cols, rows))
 
 
-@app.command("doctor")
 def doctor(
     scene: Annotated[str, typer.Argument(help="Scene folder name under $UMI_DATA/sessions/.")],
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
@@ -58,7 +50,6 @@ def doctor(
     raise typer.Exit(1)
 
 
-@app.command("view")
 def view(
     episode_id: Annotated[str, typer.Argument(help="Episode id, as in `umi sql \"SELECT episode_id FROM episodes\"`.")],
     out: Annotated[Path | None, typer.Option(help="HTML file (default $UMI_DATA/artifacts/views/<id>.html).")] = None,
@@ -78,7 +69,6 @@ def view(
     typer.echo(f"{episode_id}: {path} ({path.stat().st_size / 1e6:.1f} MB; open it in a browser)")
 
 
-@app.command("scenes")
 def scenes(
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
 ) -> None:
@@ -105,7 +95,6 @@ def scenes(
     typer.echo(format_table(["scene", "files", "folder", "why", "catalog", "videos", "not ok"], out))
 
 
-@app.command("calibrate-camera")
 def calibrate_camera(
     source: Annotated[Path, typer.Argument(help="A calibration video (GoPro MP4) or a folder of images.")],
     out: Annotated[Path, typer.Option("--out", help="Folder for camera_intrinsics.json, the report and picture.")],
@@ -161,7 +150,6 @@ def calibrate_camera(
         typer.echo(f"  {kind}: {path}")
 
 
-@app.command("synth-calibration")
 def synth_calibration(
     out: Annotated[Path, typer.Argument(help="The MP4 to write (ground truth goes beside it as <stem>_truth.json).")],
     width: Annotated[int, typer.Option(help="Video width (4:3).")] = 640,
@@ -191,17 +179,39 @@ def synth_calibration(
                f"--square-size {b.square_size} --marker-size {b.marker_size} --dict {b.dictionary} --out DIR")
 
 
-def _register() -> None:
+def register(app: typer.Typer) -> None:
+    """Add the library's commands (none needs Dagster) to ``app``; ``pipelines.cli`` assembles the ``umi`` app."""
     from umi_ops.gopro.cli import main as gopro_main
     from umi_ops.policy.cli import train_command
     from umi_ops.sim.cli import main as synth_main
 
     app.command("synth")(synth_main)
+    app.command("synth-calibration")(synth_calibration)
     app.command("gopro", help="Show what a GoPro MP4 (or .raw/.gpmf payload file) holds; export its IMU.")(gopro_main)
+    app.command("calibrate-camera")(calibrate_camera)
+    app.command("scenes")(scenes)
+    app.command("sql")(sql)
+    app.command("doctor")(doctor)
+    app.command("view")(view)
     app.command("train")(train_command)
 
 
-_register()
+def make_app(*registrars: Callable[[typer.Typer], None]) -> typer.Typer:
+    """The ``umi`` app with the library's commands and those each of ``registrars`` adds."""
+    app = typer.Typer(help="UMI: hand-held gripper videos to trained, deployed policies.", no_args_is_help=True,
+                      add_completion=False)
+
+    @app.callback()
+    def _root() -> None:
+        """UMI pipeline commands."""
+
+    for add in (register, *registrars):
+        add(app)
+    return app
+
+
+#: The library's commands alone (``python -m umi_ops.cli``); the installed ``umi`` is ``pipelines.cli.app``.
+app = make_app()
 
 if __name__ == "__main__":
     app()
