@@ -23,9 +23,6 @@ class EpisodesConfig(Config):  # type: ignore[misc]
                                   description="Shorter pieces are rejected.")
     max_gap_s: float = Field(default_factory=library_default(_CUT, "max_gap_s"),
                              description="Unusable stretches longer than this split an episode.")
-    max_width_gap_s: float = Field(default_factory=library_default(_CUT, "max_width_gap_s"),
-                                   description="Gripper widths unknown for at most this long between two measured "
-                                               "ones are interpolated; longer gaps make the frames unusable.")
     robots: list[str] = Field(default_factory=library_default(_FILTER, "robots"),
                               description="Robot models to check feasibility for.")
     speed: float = Field(default_factory=library_default(_FEASIBILITY, "speed"),
@@ -46,8 +43,7 @@ def filtered_episodes(
 
     scene = context.partition_key
     cfg = FilterConfig(
-        cut=EpisodeConfig(freq_hz=config.freq_hz, min_duration_s=config.min_duration_s, max_gap_s=config.max_gap_s,
-                          max_width_gap_s=config.max_width_gap_s),
+        cut=EpisodeConfig(freq_hz=config.freq_hz, min_duration_s=config.min_duration_s, max_gap_s=config.max_gap_s),
         robots=tuple(config.robots), feasibility=FeasibilityConfig(speed=config.speed))
     out = filter_scene(scene, umi.scene_dir(scene), video_timestamps["videos"], localized_trajectories["trajectories"],
                        gripper_calibration["widths"], cfg,

@@ -12,20 +12,26 @@ from pipelines.resources import UmiData
 
 @asset(partitions_def=scenes_partitions, group_name="markers", io_manager_key="parquet_io")
 def tag_detections(
-    context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table]
+    context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table], camera_calibration: pa.Table
 ) -> Output[pa.Table]:
-    """Finger and table tags of every frame (mapping video: every 3rd), corners and pose in the camera frame."""
+    """Finger and table tags of every frame (mapping video: every 3rd), corners and pose in the camera frame, with
+    the camera model SLAM uses too (the scene's own calibration when ``camera_calibration`` has one)."""
     from umi_ops.markers.stage import detect_scene
+    from umi_ops.slam.stage import calibrated_camera
+
+    intrinsics, _ = calibrated_camera(camera_calibration)
 
     scene = context.partition_key
 
     def progress(video_id: str, done: int, total: int) -> None:
         context.log.info(f"{scene}: tags of {video_id} ({done}/{total} videos)")
 
-    table = detect_scene(umi.scene_dir(scene), video_timestamps["videos"], progress=progress)
+    table = detect_scene(umi.scene_dir(scene), video_timestamps["videos"], progress=progress, intrinsics=intrinsics)
     ids = table.column("tag_id").to_pylist()
     per_tag = sorted({i: ids.count(i) for i in set(ids)}.items())
     return Output(table, metadata={
+        "intrinsics": "the scene's own calibration (camera_calibration)" if intrinsics is not None
+        else "the scene's camera_intrinsics.json, else UMI's HERO9 calibration",
         **table_metadata("tag_detections", table),
         "dagster/row_count": table.num_rows,
         "summary": markdown_counts(f"scene {scene}: tag detections", [(str(i), str(n)) for i, n in per_tag],

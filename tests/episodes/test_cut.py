@@ -93,10 +93,14 @@ def test_a_demo_that_is_all_lost_is_rejected_with_the_reason() -> None:
     assert not ep["valid"] and "no usable frame" in ep["reject_reason"] and out["steps"].num_rows == 0
 
 
-def test_short_width_gaps_are_bridged_long_ones_split() -> None:
+def test_widths_interpolated_upstream_are_used_unknown_ones_split() -> None:
+    """The width stage fills short gaps once (``interpolated``, :data:`umi_ops.markers.width.MAX_GAP_S`); the cut
+    uses those widths and fills nothing more: a stretch still ``unknown`` is unusable."""
     rows, widths = _traj("s/A", 300)
     for w in widths:
-        if 60 <= w["frame_idx"] < 75 or 150 <= w["frame_idx"] < 210:  # 0.5 s and 2 s of unseen finger tags
+        if 60 <= w["frame_idx"] < 75:  # 0.5 s of unseen finger tags, interpolated by the width stage
+            w["width_state"] = "interpolated"
+        if 150 <= w["frame_idx"] < 210:  # 2 s: unknown
             w["gripper_width"], w["width_state"] = None, "unknown"
     out = _cut([_video("s/A")], [(rows, widths)])
     eps = out["episodes"].to_pylist()
@@ -104,3 +108,8 @@ def test_short_width_gaps_are_bridged_long_ones_split() -> None:
     assert "gripper width unknown for 60 frames (150-209)" in eps[1]["reject_reason"]
     steps = [s for s in out["steps"].to_pylist() if s["episode_id"] == "s:A-0"]
     assert all(s["gripper_width"] == 0.05 for s in steps) and any(60 <= s["frame_idx"] < 75 for s in steps)
+    for w in widths:  # the same 0.5 s left unknown: not filled again here, the episode splits there
+        if 60 <= w["frame_idx"] < 75:
+            w["gripper_width"], w["width_state"] = None, "unknown"
+    eps = _cut([_video("s/A")], [(rows, widths)])["episodes"].to_pylist()
+    assert "gripper width unknown for 15 frames (60-74)" in eps[1]["reject_reason"]

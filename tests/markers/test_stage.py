@@ -91,3 +91,22 @@ def test_a_scene_borrows_only_the_calibration_its_manifest_declares(staged, tmp_
     (root / "sessions" / "later" / "manifest.yaml").write_text("gripper_calibration_from: [nowhere]\n")
     with pytest.raises(Failure, match="scene 'nowhere', which has none"):
         run("later", upstream)
+
+
+def test_tags_and_slam_resolve_the_camera_in_one_place(tmp_path) -> None:
+    """issue M: tag detection used the scene's intrinsics file while SLAM used the scene's own calibration. Both
+    now resolve through scene_intrinsics: the calibration, else the file, else UMI's HERO9 model, scaled."""
+    from dataclasses import replace as dc_replace
+
+    from umi_ops.camera.fisheye import UMI_HERO9_2_7K
+    from umi_ops.markers.stage import scene_intrinsics
+
+    default, src = scene_intrinsics(tmp_path, 640, 480)
+    assert "HERO9" in src and (default.width, default.height) == (640, 480)
+    on_file = dc_replace(UMI_HERO9_2_7K, fx=UMI_HERO9_2_7K.fx * 1.01)
+    on_file.save(tmp_path / "camera_intrinsics.json")
+    from_file, src = scene_intrinsics(tmp_path, 640, 480)
+    assert "camera_intrinsics.json" in src and from_file.fx == pytest.approx(default.fx * 1.01)
+    calibrated = dc_replace(UMI_HERO9_2_7K, fx=UMI_HERO9_2_7K.fx * 0.98)
+    used, src = scene_intrinsics(tmp_path, 640, 480, calibrated)
+    assert "own calibration" in src and used.fx == pytest.approx(default.fx * 0.98)

@@ -77,7 +77,7 @@ def _same(a: Any, b: Any) -> bool:
 LAYERS: list[tuple[str, Callable[[], dict[str, Any]], Callable[[], dict[str, Any]], int]] = [
     # (layer, its defaults, the library's, the least number of settings they must share)
     ("filtered_episodes config", lambda: _config_defaults(EpisodesConfig),
-     lambda: _library_defaults(EpisodeConfig, FilterConfig, FeasibilityConfig), 6),
+     lambda: _library_defaults(EpisodeConfig, FilterConfig, FeasibilityConfig), 5),
     ("trained_checkpoint config", lambda: _config_defaults(TrainingConfig), lambda: _library_defaults(TrainConfig), 6),
     ("umi train", lambda: _command_defaults(train_command), lambda: _library_defaults(TrainConfig), 14),
     ("training_dataset config", lambda: _config_defaults(DatasetAssetConfig),

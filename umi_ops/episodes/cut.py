@@ -1,8 +1,8 @@
 """Episode cutting: demonstrations (one video, or a synchronized pair) -> episodes and steps.
 
 A frame is usable when its trajectory state is ``tracked`` or ``inertial`` and its gripper
-width is known (measured, or interpolated across at most ``max_width_gap_s`` of unseen finger
-tags). Per demonstration:
+width is known (measured, or interpolated by the width stage across short stretches of unseen finger tags,
+:data:`umi_ops.markers.width.MAX_GAP_S`: gaps are filled there, once). Per demonstration:
 
 - unusable frames at both ends are trimmed;
 - the usable run is split wherever the frames are unusable for longer than
@@ -80,14 +80,11 @@ class EpisodeConfig:
     min_duration_s: float = 1.0
     max_gap_s: float = 0.1
     max_sync_s: float = 1.0 / 60.0
-    # Gripper widths unknown (finger tags unseen) for at most this long between two measured
-    # ones are interpolated; longer stretches make the frames unusable.
-    max_width_gap_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not self.freq_hz > 0:
             raise ValueError(f"freq_hz must be > 0, got {self.freq_hz}")
-        for name in ("min_duration_s", "max_gap_s", "max_sync_s", "max_width_gap_s"):
+        for name in ("min_duration_s", "max_gap_s", "max_sync_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -114,28 +111,12 @@ class _Track:
         return f"{self.video_id}: {what}" + (f" ({why})" if why else "")
 
 
-def _bridge(t_ns: NDArray[np.int64], width: NDArray[np.float64], max_gap_s: float) -> NDArray[np.float64]:
-    """Unknown widths between two known ones at most ``max_gap_s`` apart, linearly interpolated."""
-    known = np.isfinite(width)
-    if known.sum() < 2 or known.all():
-        return width
-    kt = t_ns[known]
-    j = np.searchsorted(kt, t_ns)
-    inner = ~known & (j > 0) & (j < len(kt))
-    jj = np.clip(j, 1, len(kt) - 1)
-    short = inner & ((kt[jj] - kt[jj - 1]) <= max_gap_s * 1e9)
-    out = width.copy()
-    out[short] = np.interp(t_ns[short], kt, width[known])
-    return out
-
-
-def _track(video_id: str, trajectories: pa.Table, widths: pa.Table, max_width_gap_s: float) -> _Track:
+def _track(video_id: str, trajectories: pa.Table, widths: pa.Table) -> _Track:
     tr = trajectories.filter(pc.field("video_id") == video_id).sort_by("frame_idx")
     wd = widths.filter(pc.field("video_id") == video_id)
     w_of = dict(zip(wd.column("frame_idx").to_pylist(), wd.column("gripper_width").to_pylist(), strict=True))
     fi = np.asarray(tr.column("frame_idx").to_numpy(), dtype=np.int64)
     width = np.array([np.nan if w_of.get(int(f)) is None else float(w_of[int(f)]) for f in fi], dtype=np.float64)
-    width = _bridge(np.asarray(tr.column("t_ns").to_numpy(), dtype=np.int64), width, max_width_gap_s)
     states = tr.column("state").to_pylist()
     posed = np.array([s in USABLE_STATES for s in states], dtype=bool)
     usable = posed & np.isfinite(width)
@@ -277,7 +258,7 @@ def cut_episodes(scene: str, videos: pa.Table, trajectories: pa.Table, widths: p
                                       "; ".join(f"{r['file_name']}: {r['status']}" + (f" ({r['error']})" if r["error"]
                                                                                       else "") for r in bad)))
             continue
-        tracks = [_track(r["video_id"], trajectories, widths, cfg.max_width_gap_s) for r in rows]
+        tracks = [_track(r["video_id"], trajectories, widths) for r in rows]
         e, s = _demo_episodes(scene, base, tracks, cfg, notes or {})
         episodes += e
         steps += s

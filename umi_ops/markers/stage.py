@@ -24,6 +24,7 @@ from umi_ops.ingest.roles import CALIB_MIN_CYCLES, calibration_near_misses
 from umi_ops.markers.detect import TAG_DETECTIONS_SCHEMA, detect_video
 from umi_ops.markers.width import (
     GRIPPER_WIDTHS_SCHEMA,
+    MAX_GAP_S,
     GripperCalibration,
     calibrate_gripper,
     gripper_calibrations_table,
@@ -34,10 +35,16 @@ MAPPING_STRIDE = 3
 USABLE = ("ok", "rejected")  # rejected videos (e.g. an unpaired bimanual demo) still get tags
 
 
-def scene_intrinsics(scene_dir: Path, width: int, height: int) -> tuple[FisheyeIntrinsics, str]:
-    """The scene's ``camera_intrinsics.json`` if present, else UMI's HERO9 calibration (scaled)."""
+def scene_intrinsics(scene_dir: Path, width: int, height: int,
+                     calibrated: FisheyeIntrinsics | None = None) -> tuple[FisheyeIntrinsics, str]:
+    """The camera model of a scene's videos, and where it came from: the scene's own calibration
+    (``calibrated``, the ``camera_calibration`` asset's fit) if given, else its ``camera_intrinsics.json``, else
+    UMI's HERO9 calibration; scaled to ``width`` x ``height``. The one resolution that tag detection and SLAM
+    share, so both see the same camera."""
     path = Path(scene_dir) / "camera_intrinsics.json"
-    if path.exists():
+    if calibrated is not None:
+        intr, src = calibrated, "the scene's own calibration (camera_calibration)"
+    elif path.exists():
         intr = FisheyeIntrinsics.load(path)
         src = str(path)
     else:
@@ -59,13 +66,15 @@ def detect_scene(
     tags: TagConfig | None = None,
     workers: int = 2,
     progress: Callable[[str, int, int], None] | None = None,
+    intrinsics: FisheyeIntrinsics | None = None,
 ) -> pa.Table:
-    """Tag detections of every usable video of the scene (:data:`TAG_DETECTIONS_SCHEMA`), sorted."""
+    """Tag detections of every usable video of the scene (:data:`TAG_DETECTIONS_SCHEMA`), sorted; the camera
+    model from :func:`scene_intrinsics` (``intrinsics``: the scene's own calibration, if it has one)."""
     tags = tags or TagConfig()
     rows = [r for r in videos.to_pylist() if r["status"] in USABLE and r["n_frames"]]
     jobs = []
     for r in rows:
-        intr, _ = scene_intrinsics(scene_dir, int(r["width"]), int(r["height"]))
+        intr, _ = scene_intrinsics(scene_dir, int(r["width"]), int(r["height"]), intrinsics)
         stride = MAPPING_STRIDE if r["role"] == "mapping" else 1
         jobs.append((str(r["path"]), str(r["video_id"]), intr, tags, stride))
     tables: list[pa.Table] = []
@@ -99,7 +108,7 @@ def calibrate_scene(
     *,
     tags: TagConfig | None = None,
     earlier: pa.Table | None = None,
-    max_gap_s: float = 0.5,
+    max_gap_s: float = MAX_GAP_S,
 ) -> dict[str, pa.Table]:
     """``gripper_calibrations`` (one row per gripper seen in the scene) and ``widths`` (per demo frame).
 

@@ -67,6 +67,10 @@ SINGLE_TAG_DEPTH_M = 0.008
 #: Half-width (m) of the band around the 2nd / 98th percentile that makes a closed / open plateau.
 PLATEAU_M = 0.0015
 NS_PER_S = 1_000_000_000
+#: Finger tags unseen for at most this long (s) between two measured frames: the width is interpolated there;
+#: longer stretches stay ``unknown`` (and make the frames unusable for episodes). The one gap fill of the
+#: pipeline (the episode stage fills nothing more).
+MAX_GAP_S = 1.0
 
 GRIPPER_CALIBRATIONS_SCHEMA = pa.schema(
     [
@@ -252,7 +256,7 @@ def widths_for_video(
     calibration: GripperCalibration,
     *,
     video_id: str | None = None,
-    max_gap_s: float = 0.5,
+    max_gap_s: float = MAX_GAP_S,
 ) -> pa.Table:
     """Gripper width per frame of one video (:data:`GRIPPER_WIDTHS_SCHEMA`, sorted by ``frame_idx``).
 

@@ -228,10 +228,7 @@ def map_scene(
         summary["reason"] = no_mapping_reason(videos.to_pylist())
     else:
         w, h = int(rows[0]["width"]), int(rows[0]["height"])
-        if cfg.intrinsics is not None:
-            intr = cfg.intrinsics if (cfg.intrinsics.width, cfg.intrinsics.height) == (w, h) else cfg.intrinsics.scaled(w, h)
-        else:
-            intr, _ = scene_intrinsics(scene_dir, w, h)
+        intr, _ = scene_intrinsics(scene_dir, w, h, cfg.intrinsics)
         excluded, _ = load_slam_mask(scene_dir)
         if excluded is None:  # no mask file: learn the gripper from pixels that never move
             cams = [r for r in videos.to_pylist() if r["status"] == "ok" and r["role"] in ("mapping", "demo")]
