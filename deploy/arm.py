@@ -18,6 +18,7 @@ correction of their own.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
@@ -148,6 +149,29 @@ class Camera(Protocol):
 
     def recent_frames(self, n: int) -> list[CameraFrame]:
         """The ``n`` newest frames received (fewer at the start), oldest first."""
+
+
+class StateHistory:
+    """What an :class:`Arm` implementation shares: the states it received, newest last, in ``_states`` (a
+    bounded deque it appends to), read through :meth:`read_state` and :meth:`state_history`. The class provides
+    ``clock()`` and ``_require()`` (raises unless connected)."""
+
+    _states: deque[ArmState]
+
+    def clock(self) -> float:
+        raise NotImplementedError
+
+    def _require(self) -> None:
+        raise NotImplementedError
+
+    def read_state(self) -> ArmState:
+        self._require()
+        return self._states[-1]
+
+    def state_history(self, window_s: float) -> list[ArmState]:
+        self._require()
+        t_min = self.clock() - window_s
+        return [s for s in list(self._states) if s.t_receive >= t_min]  # a copy: another thread may append
 
 
 def check_schedule(T_world_tcp: FloatArray | None, width: FloatArray | None, t: FloatArray) -> None:

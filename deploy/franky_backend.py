@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from deploy.arm import ArmState, CameraFrame, FloatArray, schedule_poses, schedule_widths
+from deploy.arm import ArmState, CameraFrame, FloatArray, StateHistory, schedule_poses, schedule_widths
 from deploy.trajectory import PoseTrajectory, ScalarTrajectory
 from umi_ops import se3
 from umi_ops.config import GripperGeometry
@@ -138,7 +138,7 @@ def _twist(T0: FloatArray, T1: FloatArray, h: float) -> tuple[FloatArray, FloatA
     return v, w
 
 
-class FrankyArm:
+class FrankyArm(StateHistory):
     """A Franka FR3 with its hand through franky (implements :class:`deploy.arm.Arm`); controller clock:
     ``time.monotonic()``. ``commands`` counts what went to the robot: impedance targets, gripper moves,
     set-up motions."""
@@ -221,15 +221,6 @@ class FrankyArm:
 
     def sleep(self, dt: float) -> None:
         time.sleep(max(0.0, dt))
-
-    def read_state(self) -> ArmState:
-        self._require()
-        return self._states[-1]
-
-    def state_history(self, window_s: float) -> list[ArmState]:
-        self._require()
-        t_min = self.clock() - window_s
-        return [s for s in list(self._states) if s.t_receive >= t_min]
 
     def schedule_waypoints(self, T_world_tcp: FloatArray, t: FloatArray) -> int:
         self._require()

@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from deploy.arm import ArmState, CameraFrame, FloatArray, schedule_poses, schedule_widths
+from deploy.arm import ArmState, CameraFrame, FloatArray, StateHistory, schedule_poses, schedule_widths
 from deploy.trajectory import PoseTrajectory, ScalarTrajectory
 from umi_ops import se3
 from umi_ops.config import GripperGeometry
@@ -132,7 +132,7 @@ class SimClock:
         self.ticks += n_ticks
 
 
-class SimArm:
+class SimArm(StateHistory):
     """A simulated arm + gripper + wrist camera (implements :class:`deploy.arm.Arm` and :class:`deploy.arm.Camera`).
 
     Time advances only through :meth:`sleep` (alias :meth:`step`), in whole ticks of ``1 / control_hz``.
@@ -214,15 +214,6 @@ class SimArm:
             self._tick()
 
     step = sleep
-
-    def read_state(self) -> ArmState:
-        self._require()
-        return self._states[-1]
-
-    def state_history(self, window_s: float) -> list[ArmState]:
-        self._require()
-        t_min = self.clock() - window_s
-        return [s for s in self._states if s.t_receive >= t_min]
 
     def schedule_waypoints(self, T_world_tcp: FloatArray, t: FloatArray) -> int:
         self._require()

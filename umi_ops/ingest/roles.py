@@ -567,7 +567,16 @@ def assign_roles(
     for i, v in enumerate(videos):
         by_serial.setdefault(_camera(v), []).append(i)
 
-    # 1. gripper ids: own evidence, then the camera's majority, then the manifest.
+    _assign_grippers(videos, out, entries, tags, by_serial)
+    fixed = _assign_calibrations(videos, out, entries, median_gyro)
+    _assign_mapping(videos, out, fixed, by_serial, tags)
+    _pair_demos(scene, videos, out, by_serial)
+    return out
+
+
+def _assign_grippers(videos: Sequence[VideoFacts], out: list[RoleDecision], entries: Mapping[str, Mapping[str, Any]],
+                     tags: TagConfig, by_serial: Mapping[str, list[int]]) -> None:
+    """1. Gripper ids: own evidence, then the camera's majority, then the manifest."""
     own: list[int | None] = [v.features.dominant_pair for v in videos]
     for i, v in enumerate(videos):
         f, d = v.features, out[i]
@@ -604,7 +613,12 @@ def assign_roles(
             a, b = tags.finger_tag_ids[g]
             out[i].finger_tag_ids = f"{a},{b}"
 
-    # 2. calibration (and manifest roles).
+
+
+def _assign_calibrations(videos: Sequence[VideoFacts], out: list[RoleDecision],
+                         entries: Mapping[str, Mapping[str, Any]], median_gyro: float | None) -> list[bool]:
+    """2. Calibration videos (and the manifest's roles); per video, whether its role is now fixed."""
+    n = len(videos)
     fixed = [False] * n
     for i, v in enumerate(videos):
         f, d = v.features, out[i]
@@ -627,7 +641,13 @@ def assign_roles(
                              f"fingers open and close {cycles} times (a calibration needs {CALIB_MIN_CYCLES}, "
                              f"finger-tag distance {np.percentile(f.distance_px, 5):.1f}-{f.open_px:.1f} px)")
 
-    # 3. mapping per camera.
+    return fixed
+
+
+def _assign_mapping(videos: Sequence[VideoFacts], out: list[RoleDecision], fixed: list[bool],
+                    by_serial: Mapping[str, list[int]], tags: TagConfig) -> None:
+    """3. The mapping video of each camera; every other video not fixed stays a demo, saying why."""
+    n = len(videos)
     def calib_range(idx: list[int]) -> float | None:
         ranges = [videos[i].features.range_px for i in idx if out[i].role == "gripper_calibration"]
         vals = [r for r in ranges if r is not None and r > 0]
@@ -684,7 +704,13 @@ def assign_roles(
                 extra = ""
             out[i].reasons.insert(0, f"demo: not calibration, not mapping{extra}")
 
-    # 4. bimanual pairing of demos.
+
+
+def _pair_demos(scene: str, videos: Sequence[VideoFacts], out: list[RoleDecision],
+                by_serial: Mapping[str, list[int]]) -> None:
+    """4. Bimanual pairing: demos of different cameras that overlap in time, most overlap first; in a scene of
+    two or more cameras a demo that pairs with nothing is rejected."""
+    n = len(videos)
     cameras = sorted(by_serial)
     demos = [i for i in range(n) if out[i].role == "demo"]
     edges: list[tuple[int, int, int]] = []
@@ -736,7 +762,6 @@ def assign_roles(
                 d.error = (f"{videos[i].file_name}: no overlapping video from the other camera "
                            f"(scene has cameras {', '.join(cameras)})")
                 d.reasons.append("rejected: no overlapping video from the other camera")
-    return out
 
 
 def calibration_sources(scene_dir: str | Path) -> list[str]:

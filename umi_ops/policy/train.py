@@ -351,6 +351,49 @@ def train(
             dist.destroy_process_group()
 
 
+def _resume(loaded: Any, model: DiffusionPolicy, ema: EMA[DiffusionPolicy] | None, opt: torch.optim.Optimizer,
+            sched: Any) -> tuple[int, list[tuple[int, float]], list[dict[str, float]]]:
+    """Put the saved training state (``train_state.safetensors``) back: weights, EMA, optimizer moments, schedule,
+    RNG states; returns the step and the loss and validation histories so far."""
+    model.load_state_dict(_prefixed(loaded.tensors, "model."))
+    if ema is not None:
+        ema_state = _prefixed(loaded.tensors, "ema.")
+        ema.model.load_state_dict(ema_state if ema_state else model.state_dict())
+        ema.step = int(loaded.meta.get("ema_step", loaded.step))
+    opt.load_state_dict(_optimizer_state(_prefixed(loaded.tensors, ""), loaded.meta["optimizer_groups"]))
+    sched.load_state_dict(loaded.meta["scheduler"])
+    _restore_rng(loaded.tensors, loaded.meta["rng"])
+    loss_history = [(int(s), float(v)) for s, v in loaded.meta.get("loss_history", [])]
+    return int(loaded.step), loss_history, list(loaded.meta.get("val_history", []))
+
+
+def _save(out: Path, at: int, model: DiffusionPolicy, ema: EMA[DiffusionPolicy] | None, normalizer: Normalizer,
+          opt: torch.optim.Optimizer, sched: Any, policy_cfg: PolicyConfig, cfg: TrainConfig, data_doc: dict[str, Any],
+          loss_history: list[tuple[int, float]], val_history: list[dict[str, float]]) -> None:
+    """Write everything to resume from step ``at`` (``train_state.safetensors``) and the checkpoint to deploy
+    (EMA weights; also under ``snapshots/`` every ``snapshot_every`` steps), each file atomically."""
+    opt_tensors, groups = _optimizer_tensors(opt)
+    rng_tensors, rng_meta = _rng_tensors()
+    tensors: dict[str, Tensor] = {f"model.{k}": v for k, v in model.state_dict().items()}
+    if ema is not None:
+        tensors.update({f"ema.{k}": v for k, v in ema.model.state_dict().items()})
+    tensors.update({f"normalizer.{k}": v for k, v in normalizer.state_dict().items()})
+    tensors.update(opt_tensors)
+    tensors.update(rng_tensors)
+    meta = {
+        "step": at, "ema_step": ema.step if ema is not None else 0, "policy": policy_cfg.to_dict(),
+        "train": cfg.to_dict(), "data": data_doc, "optimizer_groups": groups,
+        "scheduler": sched.state_dict(), "rng": rng_meta, "loss_history": loss_history,
+        "val_history": val_history,
+    }
+    save_tensors(out / STATE_FILE, tensors, {"format": _STATE_FORMAT, "state": json.dumps(meta)})
+    final = ema.model if ema is not None else model
+    extra = {"data": data_doc, "train": cfg.to_dict(), "val": val_history[-1] if val_history else None}
+    save_checkpoint(out, final, normalizer, policy_cfg, step=at, extra=extra)
+    if cfg.snapshot_every and at % cfg.snapshot_every == 0:
+        save_checkpoint(out / "snapshots" / f"step_{at:06d}", final, normalizer, policy_cfg, step=at, extra=extra)
+
+
 def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
            on_step: Callable[[int, float], None] | None, d: _Dist) -> TrainResult:
     t_start = time.perf_counter()
@@ -391,21 +434,7 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
                             weight_decay=cfg.weight_decay)
     sched = get_scheduler(cfg.lr_schedule, opt, num_warmup_steps=min(cfg.warmup_steps, cfg.max_steps),
                           num_training_steps=cfg.max_steps)
-    step = 0
-    loss_history: list[tuple[int, float]] = []
-    val_history: list[dict[str, float]] = []
-    if loaded is not None:
-        model.load_state_dict(_prefixed(loaded.tensors, "model."))
-        if ema is not None:
-            ema_state = _prefixed(loaded.tensors, "ema.")
-            ema.model.load_state_dict(ema_state if ema_state else model.state_dict())
-            ema.step = int(loaded.meta.get("ema_step", loaded.step))
-        opt.load_state_dict(_optimizer_state(_prefixed(loaded.tensors, ""), loaded.meta["optimizer_groups"]))
-        sched.load_state_dict(loaded.meta["scheduler"])
-        _restore_rng(loaded.tensors, loaded.meta["rng"])
-        step = loaded.step
-        loss_history = [(int(s), float(v)) for s, v in loaded.meta.get("loss_history", [])]
-        val_history = list(loaded.meta.get("val_history", []))
+    step, loss_history, val_history = _resume(loaded, model, ema, opt, sched) if loaded is not None else (0, [], [])
     resumed_from = step if loaded is not None else None
 
     ddp: nn.Module = model
@@ -440,28 +469,8 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
     }
 
     def save(at: int) -> None:
-        if not d.main:
-            return
-        opt_tensors, groups = _optimizer_tensors(opt)
-        rng_tensors, rng_meta = _rng_tensors()
-        tensors: dict[str, Tensor] = {f"model.{k}": v for k, v in model.state_dict().items()}
-        if ema is not None:
-            tensors.update({f"ema.{k}": v for k, v in ema.model.state_dict().items()})
-        tensors.update({f"normalizer.{k}": v for k, v in normalizer.state_dict().items()})
-        tensors.update(opt_tensors)
-        tensors.update(rng_tensors)
-        meta = {
-            "step": at, "ema_step": ema.step if ema is not None else 0, "policy": policy_cfg.to_dict(),
-            "train": cfg.to_dict(), "data": data_doc, "optimizer_groups": groups,
-            "scheduler": sched.state_dict(), "rng": rng_meta, "loss_history": loss_history,
-            "val_history": val_history,
-        }
-        save_tensors(out / STATE_FILE, tensors, {"format": _STATE_FORMAT, "state": json.dumps(meta)})
-        final = ema.model if ema is not None else model
-        extra = {"data": data_doc, "train": cfg.to_dict(), "val": val_history[-1] if val_history else None}
-        save_checkpoint(out, final, normalizer, policy_cfg, step=at, extra=extra)
-        if cfg.snapshot_every and at % cfg.snapshot_every == 0:
-            save_checkpoint(out / "snapshots" / f"step_{at:06d}", final, normalizer, policy_cfg, step=at, extra=extra)
+        if d.main:
+            _save(out, at, model, ema, normalizer, opt, sched, policy_cfg, cfg, data_doc, loss_history, val_history)
 
     mean_action: Tensor | None = None
 
