@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from deploy_fakes import FakeArm, FakeCamera, FakeClock, calibration
 
 from deploy.controller import (
     ActionChunk,
@@ -17,6 +16,7 @@ from deploy.controller import (
     SafetyConfig,
     SafetyStop,
 )
+from tests.fixtures.deploy_fakes import FakeArm, FakeCamera, FakeClock, calibration
 from umi_ops.policy.representation import actions_from_poses
 
 

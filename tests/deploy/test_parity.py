@@ -25,8 +25,6 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 import typer
-from deploy_fakes import calibration
-from test_learned import SOURCE, _build, _train
 
 from deploy import cli, evaluation
 from deploy.arm import ArmState, CameraFrame
@@ -34,6 +32,8 @@ from deploy.controller import ActionChunk, LatencyMatchedController, Observation
 from deploy.evaluation import PolicyRunner, RolloutConfig, controller_config, run_evaluation
 from deploy.latency import LatencyCalibration, default_latency_path
 from deploy.learned import LearnedPolicy, LearnedRunner
+from tests.deploy.test_learned import SOURCE, _build, _train
+from tests.fixtures.deploy_fakes import calibration
 from umi_ops import se3
 from umi_ops.policy.checkpoint import read_checkpoint_config
 from umi_ops.policy.data import PolicyDataConfig, PolicyDataset

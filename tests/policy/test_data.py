@@ -11,9 +11,9 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 from scipy.spatial.transform import Rotation
-from synthetic import smooth_lowdim
 from torch.utils.data import DataLoader
 
+from tests.fixtures.synthetic import smooth_lowdim
 from umi_ops.datasets.zarr_export import ReplayBufferWriter
 from umi_ops.policy.data import PolicyDataConfig, PolicyDataset, dataset_stats_for_normalizer, split_episodes
 from umi_ops.policy.normalizer import Normalizer, RangeFitter, fit_normalizer, images_to_float

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from test_data import write_dataset  # tests/policy is on sys.path (rootdir imports)
 
+from tests.policy.test_data import write_dataset
 from umi_ops.policy.data import PolicyDataConfig, PolicyDataset
 from umi_ops.policy.evaluate import mean_action_chunk
 from umi_ops.policy.representation import action_errors

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
-from synthetic import smooth_lowdim
 
+from tests.fixtures.synthetic import smooth_lowdim
 from umi_ops.datasets.zarr_export import ReplayBufferWriter
 from umi_ops.policy.checkpoint import CONFIG_FILE, MODEL_FILE, load_policy
 from umi_ops.policy.representation import action_errors, actions_from_poses, pose_to_mat
