@@ -179,6 +179,19 @@ def synth_calibration(
                f"--square-size {b.square_size} --marker-size {b.marker_size} --dict {b.dictionary} --out DIR")
 
 
+def check(
+    path: Annotated[Path, typer.Argument(help="A video (MP4), a frame (PNG/JPEG) or a folder (every one under it).")],
+    frames: Annotated[int, typer.Option(min=1, help="Frames sampled per video for the tags.")] = 8,
+) -> None:
+    """Preflight a recording before copying a session in: per file the camera, resolution, frame rate, lens,
+    stabilization, IMU, serial, clock, the tags in view and a verdict with the fix; exit 1 if any is unusable."""
+    from umi_ops.check import check_path, format_checks
+
+    checks = check_path(path, frames=frames)
+    typer.echo(format_checks(checks))
+    raise typer.Exit(0 if all(c.usable for c in checks) else 1)
+
+
 def register(app: typer.Typer) -> None:
     """Add the library's commands (none needs Dagster) to ``app``; ``pipelines.cli`` assembles the ``umi`` app."""
     from umi_ops.gopro.cli import main as gopro_main
@@ -189,6 +202,7 @@ def register(app: typer.Typer) -> None:
     app.command("synth-calibration")(synth_calibration)
     app.command("gopro", help="Show what a GoPro MP4 (or .raw/.gpmf payload file) holds; export its IMU.")(gopro_main)
     app.command("calibrate-camera")(calibrate_camera)
+    app.command("check")(check)
     app.command("scenes")(scenes)
     app.command("sql")(sql)
     app.command("doctor")(doctor)

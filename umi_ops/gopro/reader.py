@@ -232,6 +232,7 @@ class GoProFile:
     creation_time_ns: int | None = None
     timecode: str | None = None
     n_payloads: int = 0
+    settings: dict[str, str] = field(default_factory=dict)  # SETTING_KEYS the file records (lens, stabilization)
 
 
 # ------------------------------------------------------------------------------ axes
@@ -545,12 +546,18 @@ def _generic_device_name(name: str | None) -> bool:
     return not name or name.lower() in ("camera", "global settings", "video global settings")
 
 
+#: The text settings read from a file's ``moov/udta/GPMF`` (and payloads): serial, model, firmware, and the
+#: recording settings a preflight checks (``VFOV`` lens / field of view, ``EISE`` stabilization on "Y"/"N",
+#: ``EISA`` which stabilization, e.g. "HS EIS" for HyperSmooth).
+SETTING_KEYS = ("CASN", "MINF", "FMWR", "VFOV", "EISE", "EISA")
+
+
 def _settings_from_klv(klvs: list[KLV]) -> dict[str, str]:
-    """CASN (serial), MINF (model), FMWR (firmware) found anywhere in a KLV tree."""
+    """The :data:`SETTING_KEYS` found anywhere in a KLV tree (the first of each)."""
     found: dict[str, str] = {}
     for top in klvs:
         for k in top.walk():
-            if k.key in ("CASN", "MINF", "FMWR") and k.key not in found and k.type_char in ("c", "u"):
+            if k.key in SETTING_KEYS and k.key not in found and k.type_char in ("c", "u"):
                 v = _first_str(k)
                 if v:
                     found[k.key] = v
@@ -677,6 +684,7 @@ def read_gopro(path: str | os.PathLike[str]) -> GoProFile:
         creation_time_ns=creation_ns,
         timecode=tc_label,
         n_payloads=len(payloads),
+        settings=settings,
     )
 
 
@@ -755,6 +763,7 @@ def read_gpmf_payloads(path: str | os.PathLike[str]) -> GoProFile:
         warnings=warns,
         firmware=settings.get("FMWR"),
         n_payloads=len(payloads),
+        settings=settings,
     )
 
 
