@@ -52,6 +52,7 @@ def test_every_scene_compiles_and_steps_without_warnings(task_name: str, robot: 
             world.close()
 
 
+@pytest.mark.e2e  # closed-loop episodes in the simulator
 @pytest.mark.parametrize("robot", ROBOT_NAMES)
 def test_scripted_cup_arrangement_succeeds(robot: str, calibrations: dict[str, LatencyCalibration]) -> None:
     r = run_episode(RolloutConfig(task="cup_arrangement", robot=robot), 0, [calibrations[robot]], ScriptedRunner())
@@ -62,6 +63,7 @@ def test_scripted_cup_arrangement_succeeds(robot: str, calibrations: dict[str, L
     assert np.abs(r.qd).max(axis=0).max() <= np.max(r.qd_max) * 1.001
 
 
+@pytest.mark.e2e  # closed-loop episodes in the simulator
 @pytest.mark.parametrize("robot", ROBOT_NAMES)
 def test_scripted_dynamic_toss_rollout(robot: str, calibrations: dict[str, LatencyCalibration]) -> None:
     r = run_episode(RolloutConfig(task="dynamic_toss", robot=robot), 0, [calibrations[robot]], ScriptedRunner())
@@ -72,6 +74,7 @@ def test_scripted_dynamic_toss_rollout(robot: str, calibrations: dict[str, Laten
         assert r.row["success"], r.row["detail"]
 
 
+@pytest.mark.e2e  # closed-loop episodes in the simulator
 def test_latency_matching_matters_for_tossing(calibrations: dict[str, LatencyCalibration]) -> None:
     on = run_episode(RolloutConfig(task="dynamic_toss", robot="ur5e"), 1, [calibrations["ur5e"]], ScriptedRunner())
     off = run_episode(RolloutConfig(task="dynamic_toss", robot="ur5e", latency_matching=False), 1,
@@ -80,6 +83,7 @@ def test_latency_matching_matters_for_tossing(calibrations: dict[str, LatencyCal
     assert off.row["objects_success"] < 2, off.row["detail"]
 
 
+@pytest.mark.e2e  # closed-loop episodes in the simulator
 def test_moving_the_base_mid_episode_does_not_change_the_outcome(calibrations: dict[str, LatencyCalibration]
                                                                  ) -> None:
     cal = [calibrations["ur5e"]]
@@ -94,6 +98,7 @@ def test_moving_the_base_mid_episode_does_not_change_the_outcome(calibrations: d
     assert not fixed.row["success"]
 
 
+@pytest.mark.e2e  # closed-loop episodes in the simulator
 @pytest.mark.parametrize("robot", ROBOT_NAMES)
 def test_scripted_box_lift_on_two_arms(robot: str, calibrations: dict[str, LatencyCalibration]) -> None:
     """The two-gripper task of the virtual gripper on two arms: both grippers hold the box (soft-synced
@@ -111,6 +116,7 @@ class _BrokenRunner(ScriptedRunner):
         raise RuntimeError("no policy here")
 
 
+@pytest.mark.e2e  # closed-loop episodes in the simulator
 def test_an_episode_that_cannot_run_is_a_failed_row_and_the_rest_go_on(calibrations: dict[str, LatencyCalibration]
                                                                       ) -> None:
     from deploy.evaluation import run_evaluation
@@ -121,6 +127,7 @@ def test_an_episode_that_cannot_run_is_a_failed_row_and_the_rest_go_on(calibrati
     assert all(r.row["stop_reason"] == "error: RuntimeError: no policy here" for r in res)
 
 
+@pytest.mark.e2e  # closed-loop episodes in the simulator
 def test_rollout_video_shows_both_views(tmp_path) -> None:  # type: ignore[no-untyped-def]
     import av
 
