@@ -321,6 +321,35 @@ def _frames_checked(
         yield a
 
 
+def _checked_args(fps: Fraction, width: int, height: int, start_time_ns: int, telemetry: bool, serial: str,
+                  accl: ImuSeries, gyro: ImuSeries) -> int:
+    """Raise ValueError for an impossible request; the start time as an int."""
+    if fps <= 0:
+        raise ValueError(f"fps must be > 0, got {fps}")
+    if width <= 0 or height <= 0 or width % 2 or height % 2:
+        raise ValueError(f"width and height must be positive and even (yuv420p), got {width}x{height}")
+    if not isinstance(start_time_ns, int | np.integer) or start_time_ns < 0:
+        raise ValueError(f"start_time_ns must be a non-negative int (ns since 1970), got {start_time_ns!r}")
+    if telemetry:
+        if not serial or not serial.isascii():
+            raise ValueError(f"serial must be a non-empty ASCII string, got {serial!r}")
+        if not len(accl) or not len(gyro):
+            raise ValueError("accl and gyro must hold samples when telemetry=True")
+    return int(start_time_ns)
+
+
+def _publish(tmp: Path, out_path: Path) -> None:
+    """Make the finished ``tmp`` durable and rename it to ``out_path`` (atomic; the folder synced too)."""
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, out_path)
+    dir_fd = os.open(out_path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
 def write_gopro_mp4(
     path: str | os.PathLike[str],
     frames: Iterable[npt.NDArray[np.uint8]],
@@ -347,18 +376,7 @@ def write_gopro_mp4(
     """
     out_path = Path(path)
     fps = Fraction(fps)
-    if fps <= 0:
-        raise ValueError(f"fps must be > 0, got {fps}")
-    if width <= 0 or height <= 0 or width % 2 or height % 2:
-        raise ValueError(f"width and height must be positive and even (yuv420p), got {width}x{height}")
-    if not isinstance(start_time_ns, int | np.integer) or start_time_ns < 0:
-        raise ValueError(f"start_time_ns must be a non-negative int (ns since 1970), got {start_time_ns!r}")
-    start_time_ns = int(start_time_ns)
-    if telemetry:
-        if not serial or not serial.isascii():
-            raise ValueError(f"serial must be a non-empty ASCII string, got {serial!r}")
-        if not len(accl) or not len(gyro):
-            raise ValueError("accl and gyro must hold samples when telemetry=True")
+    start_time_ns = _checked_args(fps, width, height, start_time_ns, telemetry, serial, accl, gyro)
     tmp = out_path.with_name(f".{out_path.name}.partial")
     try:
         tel = _Telemetry(fps, model, accl, gyro) if telemetry else None
@@ -421,14 +439,7 @@ def write_gopro_mp4(
             container.close()
         if tel is not None and ds is not None:
             _add_udta_gpmf(tmp, ds.index, serial, model)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, out_path)
-        dir_fd = os.open(out_path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+        _publish(tmp, out_path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
