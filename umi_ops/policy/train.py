@@ -351,6 +351,29 @@ def train(
             dist.destroy_process_group()
 
 
+def _loaders(train_ds: PolicyDataset, val_ds: PolicyDataset | None, cfg: TrainConfig, d: _Dist,
+             device: torch.device) -> tuple[_ResumableSampler, DataLoader[Any], DataLoader[Any] | None, int]:
+    """The resumable training sampler and loader (this rank's shard), the validation loader (rank 0 only) and the
+    batch size per process (``cfg.batch_size``, or fewer when the shard is smaller, with a warning)."""
+    sampler = _ResumableSampler(train_ds, num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed,
+                                drop_last=True)
+    per_rank = sampler.num_samples
+    batch_size = cfg.batch_size
+    if per_rank < batch_size:
+        warnings.warn(f"batch_size {batch_size} > {per_rank} training samples per process; using {per_rank}",
+                      stacklevel=3)
+        batch_size = per_rank
+    pin = device.type == "cuda"
+    loader = DataLoader(train_ds, batch_size=batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                        drop_last=True, pin_memory=pin, persistent_workers=False,
+                        generator=torch.Generator().manual_seed(cfg.seed))
+    val_loader = None
+    if val_ds is not None and len(val_ds) > 0 and d.main:
+        val_loader = DataLoader(val_ds, batch_size=batch_size, shuffle=False, num_workers=cfg.num_workers,
+                                pin_memory=pin)
+    return sampler, loader, val_loader, batch_size
+
+
 def _resume(loaded: Any, model: DiffusionPolicy, ema: EMA[DiffusionPolicy] | None, opt: torch.optim.Optimizer,
             sched: Any) -> tuple[int, list[tuple[int, float]], list[dict[str, float]]]:
     """Put the saved training state (``train_state.safetensors``) back: weights, EMA, optimizer moments, schedule,
@@ -441,23 +464,8 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
     if d.world > 1:
         ddp = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
 
-    sampler = _ResumableSampler(train_ds, num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed,
-                                drop_last=True)
-    per_rank = sampler.num_samples
-    batch_size = cfg.batch_size
-    if per_rank < batch_size:
-        warnings.warn(f"batch_size {batch_size} > {per_rank} training samples per process; using {per_rank}",
-                      stacklevel=2)
-        batch_size = per_rank
-    steps_per_epoch = per_rank // batch_size
-    pin = device.type == "cuda"
-    loader = DataLoader(train_ds, batch_size=batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                        drop_last=True, pin_memory=pin, persistent_workers=False,
-                        generator=torch.Generator().manual_seed(cfg.seed))
-    val_loader = None
-    if val_ds is not None and len(val_ds) > 0 and d.main:
-        val_loader = DataLoader(val_ds, batch_size=batch_size, shuffle=False, num_workers=cfg.num_workers,
-                                pin_memory=pin)
+    sampler, loader, val_loader, batch_size = _loaders(train_ds, val_ds, cfg, d, device)
+    steps_per_epoch = sampler.num_samples // batch_size
     amp = cfg.mixed_precision and device.type == "cuda"
 
     data_doc = {
