@@ -46,11 +46,12 @@ from deploy.sim_world import SimWorld
 from deploy.tasks import DeployTask, get_deploy_task
 from umi_ops import se3
 from umi_ops.artifacts import artifact_path, data_root
+from umi_ops.names import FILTERED_EPISODES
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
-ASSET = "filtered_episodes"
+ASSET = FILTERED_EPISODES
 REPLAY_COLUMNS = ("scene", "episode_id", "robot", "speed", "success", "detail", "stop_reason", "safety_events",
                   "duration_s", "n_steps")
 REPLAY_SCHEMA = pa.schema([("scene", pa.string()), ("episode_id", pa.string()), ("robot", pa.string()),

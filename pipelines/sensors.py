@@ -27,11 +27,12 @@ from pipelines.assets.ingest import FOLDER_SIGNATURE
 from pipelines.jobs import catalog_job, scene_job
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
+from umi_ops import names
 from umi_ops.scenes import DEFAULT_SETTLE_S, is_complete, list_scenes, look
 
 #: The first and the last asset of ``scene_job``: a scene counts as processed when the last was materialized
 #: after the first, whose metadata holds the folder signature it read.
-FIRST_SCENE_ASSET, LAST_SCENE_ASSET = AssetKey("raw_videos"), AssetKey("filtered_episodes")
+FIRST_SCENE_ASSET, LAST_SCENE_ASSET = AssetKey(names.SCENE_ASSETS[0]), AssetKey(names.SCENE_ASSETS[-1])
 
 
 def processed_signature(instance: DagsterInstance, scene: str) -> str | None:

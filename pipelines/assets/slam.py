@@ -9,6 +9,7 @@ from dagster import AssetExecutionContext, MetadataValue, Output, asset
 from pipelines.metadata import markdown_counts, picture, relative_path, table_metadata
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
+from umi_ops import names
 
 if TYPE_CHECKING:
     from umi_ops.slam.stage import SlamConfig
@@ -77,7 +78,7 @@ def localized_trajectories(
 
     scene = context.partition_key
     vt = video_timestamps
-    folder = umi.path / "artifacts" / "localized_trajectories" / scene
+    folder = umi.path / "artifacts" / names.LOCALIZED_TRAJECTORIES / scene
     out = localize_scene(scene, umi.scene_dir(scene), vt["videos"], vt["frames"], vt["imu"], scene_map["map_summary"],
                          folder / "camera_trajectories", config=_slam_config(camera_calibration),
                          progress=lambda v, d, n: context.log.info(f"{scene}: localized {v} ({d}/{n} videos)"))
