@@ -82,7 +82,7 @@ def dataset(
     from pipelines.run import instance_for, materialize_dataset
 
     cfg = _given(name=name, scenes=list(scene or []), where=where, image_size=image_size, mirror_swap=mirror_swap)
-    res = materialize_dataset(instance_for(r), cfg, root=r)
+    res = materialize_dataset(instance_for(r), cfg, root=r, say=lambda line: typer.echo(line, err=True))
     if not res.success:
         typer.echo(f"dataset FAILED: {'; '.join(res.failed_steps)} (run {res.run_id})", err=True)
         raise typer.Exit(1)
@@ -113,7 +113,8 @@ def evaluate(
 
     cfg = _given(checkpoint=checkpoint, task=task, robots=list(robot) if robot else None, episodes=episodes,
                  latency_matching=False if no_latency_matching else None, seed=seed)
-    res = materialize_asset_job(instance_for(r), "evaluation_job", "policy_evaluation", cfg, root=r)
+    res = materialize_asset_job(instance_for(r), "evaluation_job", "policy_evaluation", cfg, root=r,
+                               say=lambda line: typer.echo(line, err=True))
     if not res.success:
         typer.echo(f"evaluation FAILED: {'; '.join(res.failed_steps)} (run {res.run_id})", err=True)
         raise typer.Exit(1)

@@ -145,20 +145,24 @@ def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = N
 
 
 def materialize_asset_job(instance: DagsterInstance, job: str, asset: str, config: dict[str, object],
-                          root: Path | None = None) -> SceneRun:
+                          root: Path | None = None, say: Say | None = None, verbose: bool = False) -> SceneRun:
     """Run the unpartitioned ``job`` whose asset ``asset`` takes ``config`` (its Config fields), on the data root
-    ``root`` (None: ``$UMI_DATA``)."""
+    ``root`` (None: ``$UMI_DATA``). ``say`` gets a line per step and per progress message; Dagster's own log
+    reaches the console only with ``verbose`` (as for :func:`materialize_scene`)."""
     from pipelines.definitions import defs
 
-    result = defs.resolve_job_def(job).execute_in_process(
-        instance=instance, raise_on_error=False, run_config={**data_config(root), "ops": {asset: {"config": config}}}
-    )
+    run_id = make_new_run_id()
+    run_config = {**data_config(root), **({} if verbose else QUIET), "ops": {asset: {"config": config}}}
+    with watching(instance, run_id, asset, say):
+        result = defs.resolve_job_def(job).execute_in_process(
+            instance=instance, raise_on_error=False, run_id=run_id, run_config=run_config)
     failed = [e.step_key or "?" for e in result.all_events if e.is_step_failure]
     errors = [str(e.event_specific_data.error.message) for e in result.all_events  # type: ignore[union-attr]
               if e.is_step_failure and e.event_specific_data is not None]
     return SceneRun(asset, result.success, result.run_id, failed + errors)
 
 
-def materialize_dataset(instance: DagsterInstance, config: dict[str, object], root: Path | None = None) -> SceneRun:
+def materialize_dataset(instance: DagsterInstance, config: dict[str, object], root: Path | None = None,
+                        say: Say | None = None) -> SceneRun:
     """Run ``dataset_job`` (the ``training_dataset`` asset) with ``config`` (its DatasetConfig fields)."""
-    return materialize_asset_job(instance, "dataset_job", "training_dataset", config, root)
+    return materialize_asset_job(instance, "dataset_job", "training_dataset", config, root, say)
