@@ -21,6 +21,7 @@ def test_a_virtual_session_is_usable_and_says_what_it_holds(slam_session) -> Non
     assert any(c.table_tag for c in checks)  # the mapping video sees the table tag
     facts = checks[0].facts
     assert facts["model"] == "HERO9 Black" and facts["serial"] != "none" and facts["IMU"].startswith("gyro 200 Hz")
+    assert facts["stabilization"] == "off" and facts["lens"] == "Wide (VFOV W)"  # recorded as UMI sets a HERO9
     assert "files usable" in res.output
 
 

@@ -11,7 +11,8 @@ HERO9 Black writes and UMI's pipeline reads:
   ACCL and GYRO in the camera's stored axis order (the exact inverse of the reader's
   mapping), and SHUT (a constant, synthetic 1/(2 fps) exposure per frame) whose ``STMP``
   marks the first frame, so readers align the IMU to the video as on a real camera;
-- ``moov/udta/GPMF`` with the serial (``CASN``) and model (``MINF``), added after muxing by
+- ``moov/udta/GPMF`` with the serial (``CASN``), model (``MINF``) and UMI's recording settings (lens
+  ``VFOV`` W, stabilization ``EISE`` N: what ``umi check`` reads), added after muxing by
   rewriting the ``moov`` box, which ffmpeg writes last (no chunk offset moves);
 - the creation time (``mvhd``, whole seconds) and a ``tmcd`` timecode track holding the first
   frame's time of day (one frame resolution).
@@ -238,6 +239,8 @@ def _gpmf_udta_body(serial: str, model: str) -> bytes:
             encode_string("DVNM", "Global Settings"),
             encode_string("CASN", serial),
             encode_string("MINF", model),
+            encode_string("VFOV", "W"),  # the lens as UMI sets it: Wide (the Max Lens Mod's fisheye) ...
+            encode_string("EISE", "N"),  # ... with HyperSmooth off (SLAM needs the unstabilized image)
         ],
     )
 
