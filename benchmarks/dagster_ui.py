@@ -24,13 +24,13 @@ import time
 import urllib.request
 from pathlib import Path
 
+from umi_ops import names
+
 REPO = Path(__file__).resolve().parent.parent
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync"]
 #: asset -> the pictures its page must show (at least this many rendered images)
-LINEAGE_ASSETS = ("raw_videos", "video_timestamps", "tag_detections", "gripper_calibration", "scene_map",
-                  "localized_trajectories", "filtered_episodes", "episode_catalog", "training_dataset",
-                  "trained_checkpoint", "policy_evaluation")
+LINEAGE_ASSETS = names.ASSETS  # every asset, as the lineage graph should draw them
 PAGES = {"localized_trajectories": 1, "filtered_episodes": 1, "trained_checkpoint": 1, "policy_evaluation": 1}
 
 
@@ -116,9 +116,9 @@ def main() -> int:
                       f"{', NEVER MATERIALIZED' if never else ''} -> {'ok' if good else 'FAIL'}", flush=True)
             # The global lineage graph: as it first opens (Dagster collapses every group), and through the link
             # `umi ui` prints (every group expanded).
-            groups = ",".join(f"global@global:{g}" for g in ("catalog", "dataset", "episodes", "evaluation", "ingest",
-                                                             "markers", "slam", "training"))
-            for name, url in (("lineage", "/asset-groups"), ("lineage_expanded", f"/asset-groups?expanded={groups}")):
+            from pipelines.cli import lineage_link
+
+            for name, url in (("lineage", "/asset-groups"), ("lineage_expanded", lineage_link())):
                 page.goto(base + url, wait_until="networkidle", timeout=120_000)
                 page.wait_for_timeout(5000)
                 page.screenshot(path=str(args.out / f"{name}.png"))

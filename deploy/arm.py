@@ -18,6 +18,7 @@ correction of their own.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -151,18 +152,20 @@ class Camera(Protocol):
         """The ``n`` newest frames received (fewer at the start), oldest first."""
 
 
-class StateHistory:
+class StateHistory(ABC):
     """What an :class:`Arm` implementation shares: the states it received, newest last, in ``_states`` (a
     bounded deque it appends to), read through :meth:`read_state` and :meth:`state_history`. The class provides
     ``clock()`` and ``_require()`` (raises unless connected)."""
 
     _states: deque[ArmState]
 
+    @abstractmethod
     def clock(self) -> float:
-        raise NotImplementedError
+        """Seconds on the arm's clock."""
 
+    @abstractmethod
     def _require(self) -> None:
-        raise NotImplementedError
+        """Raise unless connected."""
 
     def read_state(self) -> ArmState:
         self._require()

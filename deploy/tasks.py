@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -90,8 +90,20 @@ class DeployTask(Protocol):
         ...
 
 
+class _OneDefinition:
+    """A deploy task's plan and success check: its virtual task's (``robot_plan``, ``check``)."""
+
+    sim_task: Task
+
+    def plan(self, start: list[FloatArray], width: list[float], objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
+        return self.sim_task.robot_plan(start, width, objects)
+
+    def evaluate(self, world: SimWorld) -> TaskOutcome:
+        return self.sim_task.check(episode_end(world))
+
+
 @dataclass(frozen=True)
-class CupArrangementTask:
+class CupArrangementTask(_OneDefinition):
     name: str = "cup_arrangement"
     sim_task: Task = field(default_factory=cup.CupArrangement)
     n_arms: int = 1
@@ -114,15 +126,10 @@ class CupArrangementTask:
     def sample_objects(self, rng: np.random.Generator) -> dict[str, FloatArray]:
         return cup.sample_objects(rng)  # the demonstrations' own distribution
 
-    def plan(self, start: list[FloatArray], width: list[float], objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
-        return self.sim_task.robot_plan(start, width, objects)
-
-    def evaluate(self, world: SimWorld) -> TaskOutcome:
-        return self.sim_task.check(episode_end(world))
 
 
 @dataclass(frozen=True)
-class DynamicTossTask:
+class DynamicTossTask(_OneDefinition):
     name: str = "dynamic_toss"
     sim_task: Task = field(default_factory=toss.DynamicToss)
     n_arms: int = 1
@@ -147,14 +154,11 @@ class DynamicTossTask:
         return self.sim_task.sample_objects(rng)  # type: ignore[attr-defined, no-any-return]
 
     def plan(self, start: list[FloatArray], width: list[float], objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
-        return toss.DynamicToss().robot_plan(start, width, objects, self.params)
-
-    def evaluate(self, world: SimWorld) -> TaskOutcome:
-        return self.sim_task.check(episode_end(world))
+        return cast(toss.DynamicToss, self.sim_task).robot_plan(start, width, objects, self.params)
 
 
 @dataclass(frozen=True)
-class BoxLiftTask:
+class BoxLiftTask(_OneDefinition):
     """The two-handed task of the virtual gripper (:mod:`umi_ops.sim.tasks.box_lift`) on two arms: grasp the
     long box by its ends, lift it, carry it :data:`~umi_ops.sim.tasks.box_lift.CARRY` (m, table frame) and put it
     down (plan and success check: :class:`~umi_ops.sim.tasks.box_lift.BoxLift`)."""
@@ -182,11 +186,6 @@ class BoxLiftTask:
         p = np.array([rng.uniform(-0.04, 0.04), rng.uniform(0.08, 0.16), box.BOX_HALF[2]])
         return {"box": se3.make_T(Rotation.from_euler("z", rng.uniform(-0.15, 0.15)), p)}
 
-    def plan(self, start: list[FloatArray], width: list[float], objects: dict[str, FloatArray]) -> list[DenseTrajectory]:
-        return self.sim_task.robot_plan(start, width, objects)
-
-    def evaluate(self, world: SimWorld) -> TaskOutcome:
-        return self.sim_task.check(episode_end(world))
 
 
 DEPLOY_TASKS: dict[str, DeployTask] = {t.name: t for t in (CupArrangementTask(), DynamicTossTask(), BoxLiftTask())}

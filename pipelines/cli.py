@@ -137,18 +137,22 @@ def ui(
     import shutil
     import sys
 
-    from pipelines.definitions import defs
-
     r = data_root(root).resolve()
     env = {**os.environ, "UMI_DATA": str(r), "DAGSTER_HOME": os.environ.get("DAGSTER_HOME") or str(r / "dagster_home")}
     Path(env["DAGSTER_HOME"]).mkdir(parents=True, exist_ok=True)
-    graph = defs.resolve_asset_graph()
-    groups = sorted({graph.get(k).group_name for k in graph.get_all_asset_keys()} - {None})
     typer.echo(f"UMI_DATA={r} DAGSTER_HOME={env['DAGSTER_HOME']}")
-    expanded = ",".join(f"global@global:{g}" for g in groups)  # the UI's group ids
-    typer.echo(f"lineage, every group open: http://127.0.0.1:{port}/asset-groups?expanded={expanded}")
+    typer.echo(f"lineage, every group open: http://127.0.0.1:{port}{lineage_link()}")
     dagster = shutil.which("dagster", path=str(Path(sys.executable).parent)) or "dagster"
     os.execvpe(dagster, [dagster, "dev", "-m", "pipelines.definitions", "-p", str(port)], env)
+
+
+def lineage_link() -> str:
+    """The UI's global lineage path with every asset group expanded (Dagster opens it with all collapsed)."""
+    from pipelines.definitions import defs
+
+    graph = defs.resolve_asset_graph()
+    groups = sorted({graph.get(k).group_name for k in graph.get_all_asset_keys()} - {None})
+    return "/asset-groups?expanded=" + ",".join(f"global@global:{g}" for g in groups)  # the UI's group ids
 
 
 def _given(**options: object) -> dict[str, object]:

@@ -20,10 +20,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from umi_ops.camera.fisheye import UMI_HERO9_2_7K
 from umi_ops.config import TagConfig
 from umi_ops.gopro.reader import GoProError, read_gopro
 from umi_ops.markers.detect import TagDetector
-from umi_ops.markers.stage import scene_intrinsics
 
 VIDEO_SUFFIXES = (".mp4", ".mov")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -157,8 +157,8 @@ def _sample_frames(path: Path, n: int) -> list[NDArray[np.uint8]]:
 def _tags(c: FileCheck, frames: list[NDArray[np.uint8]], tags: TagConfig, width: int | None = None,
           height: int | None = None) -> None:
     h, w = frames[0].shape
-    intr, _ = scene_intrinsics(Path("."), width or w, height or h)
-    detector = TagDetector(intr, tags)
+    # only which tags are in view is reported: UMI's lens model at this size serves (no pose is reported)
+    detector = TagDetector(UMI_HERO9_2_7K.scaled(width or w, height or h), tags)
     seen: Counter[int] = Counter()
     pairs: Counter[int] = Counter()
     for f in frames:

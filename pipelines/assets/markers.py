@@ -9,6 +9,7 @@ from pipelines.metadata import markdown_counts, picture, table_metadata
 from pipelines.partitions import scenes_partitions
 from pipelines.resources import UmiData
 from umi_ops import names
+from umi_ops.artifacts import artifact_path
 
 
 @asset(partitions_def=scenes_partitions, group_name="markers", io_manager_key="parquet_io")
@@ -85,7 +86,7 @@ def _declared_calibrations(umi: UmiData, scene: str) -> tuple[pa.Table | None, l
         raise Failure(description=str(e)) from None
     tables = []
     for src in sources:
-        path = umi.path / names.table_glob(names.GRIPPER_CALIBRATION, "gripper_calibrations").replace("*", src)
+        path = artifact_path(umi.path, names.GRIPPER_CALIBRATION, src, "gripper_calibrations")
         if src == scene or not path.is_file():
             raise Failure(description=f"scene {scene}: its manifest.yaml borrows the gripper calibration of scene "
                                       f"{src!r}, which has none ({path} is missing): materialize "

@@ -36,7 +36,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import av
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -158,18 +157,12 @@ def _plan(episodes: pa.Table, steps: pa.Table, videos: pa.Table, cfg: DatasetCon
 
 
 def _source_size(videos: pa.Table, used: set[str]) -> tuple[int, int] | None:
-    """(width, height) shared by the ``used`` videos (from the table's ``width``/``height``, else read from the
-    files' streams); None when they differ."""
-    if {"width", "height"} <= set(videos.column_names):
-        rows = [r for r in videos.select(["video_id", "width", "height"]).to_pylist() if str(r["video_id"]) in used]
-        sizes = {(int(r["width"]), int(r["height"])) for r in rows if r["width"] and r["height"]}
-    else:
-        sizes = set()
-        paths = dict(zip(videos.column("video_id").to_pylist(), videos.column("path").to_pylist(), strict=True))
-        for vid in sorted(used):
-            with av.open(str(paths[vid])) as c:
-                s = c.streams.video[0]
-                sizes.add((int(s.width), int(s.height)))
+    """(width, height) shared by the ``used`` videos, from the videos table's ``width``/``height`` (the ingest's);
+    None when they differ or the table does not say."""
+    if not {"width", "height"} <= set(videos.column_names):
+        return None
+    rows = [r for r in videos.select(["video_id", "width", "height"]).to_pylist() if str(r["video_id"]) in used]
+    sizes = {(int(r["width"]), int(r["height"])) for r in rows if r["width"] and r["height"]}
     return next(iter(sizes)) if len(sizes) == 1 else None
 
 
