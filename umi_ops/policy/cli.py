@@ -86,7 +86,11 @@ def train_command(
     except (ValueError, FileNotFoundError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
-    if int(os.environ.get("RANK", "0")) != 0:
+    rank = int(os.environ.get("RANK", "0"))
+    if res.world_size > 1:  # every process says what it holds; _agreed_digest has already checked they agree
+        typer.echo(f"rank {rank} of {res.world_size}: {res.step} steps, parameters sha256 {res.param_digest} "
+                   f"(the same on every process)")
+    if rank != 0:
         return
     from umi_ops.policy.pictures import training_picture
 

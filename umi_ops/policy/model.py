@@ -27,6 +27,7 @@ from diffusers.schedulers.scheduling_ddpm import DDPMScheduler
 from torch import Tensor, nn
 
 from umi_ops.policy.normalizer import Normalizer
+from umi_ops.policy.rng import Randomness, randint, randn
 from umi_ops.policy.unet import ConditionalUnet1D
 from umi_ops.policy.vision import ClipVisionEncoder, ImageAugment, ResNet18GN, load_encoder_weights
 
@@ -281,7 +282,7 @@ class DiffusionPolicy(nn.Module):
         if lowdim.ndim != 3 or tuple(lowdim.shape[1:]) != (c.obs_horizon, c.lowdim_dim):
             raise ValueError(f"lowdim must be (B, {c.obs_horizon}, {c.lowdim_dim}), got {tuple(lowdim.shape)}")
 
-    def encode_obs(self, images: Tensor, nlowdim: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    def encode_obs(self, images: Tensor, nlowdim: Tensor, generator: Randomness = None) -> Tensor:
         """images (B, n_cams, To, 3, H, W), normalized lowdim (B, To, D) -> conditioning (B, cond_dim).
 
         Augmentation is random in train mode (from ``generator``) and a centre crop in eval mode.
@@ -298,9 +299,10 @@ class DiffusionPolicy(nn.Module):
 
     # ------------------------------------------------------------------ training / inference
 
-    def compute_loss(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+    def compute_loss(self, batch: dict[str, Tensor], generator: Randomness = None) -> Tensor:
         """Mean squared error of the predicted noise (or sample) on a raw batch; randomness (augmentation,
-        timesteps, noise) from ``generator`` (torch's global generator when None)."""
+        timesteps, noise) from ``generator``: one for the batch or one per sample (:mod:`umi_ops.policy.rng`;
+        torch's global generator when None)."""
         norm = self.normalizer
         images, lowdim, action = batch["images"], batch["lowdim"], batch["action"]
         self._check_obs(images, lowdim)
@@ -314,16 +316,14 @@ class DiffusionPolicy(nn.Module):
         if c.noise_samples > 1:  # (B * K, ...): K noisy copies of each action on one observation encoding
             cond = cond.repeat_interleave(c.noise_samples, dim=0)
             naction = naction.repeat_interleave(c.noise_samples, dim=0)
-        b = naction.shape[0]
-        gdev = generator.device if generator is not None else torch.device("cpu")
-        noise = torch.randn(naction.shape, generator=generator, device=gdev).to(dev)
-        t = torch.randint(0, c.num_train_timesteps, (b,), generator=generator, device=gdev).to(dev)
+        noise = randn(naction.shape, generator, dev)
+        t = randint(c.num_train_timesteps, naction.shape[0], generator, dev)
         noisy = self.noise_scheduler.add_noise(naction, noise, t)  # type: ignore[arg-type]
         pred = self.unet(noisy, t, cond)
         target = noise if c.prediction_type == "epsilon" else naction
         return torch.mean((pred.float() - target) ** 2)
 
-    def forward(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+    def forward(self, batch: dict[str, Tensor], generator: Randomness = None) -> Tensor:
         """:meth:`compute_loss` (so DistributedDataParallel's hooks see the training call)."""
         return self.compute_loss(batch, generator)
 

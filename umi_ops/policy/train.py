@@ -30,6 +30,7 @@ writes. Mixed precision (bf16 autocast) is used on CUDA only.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -59,6 +60,7 @@ from umi_ops.policy.evaluate import mean_action_chunk
 from umi_ops.policy.model import DiffusionPolicy, PolicyConfig, policy_config
 from umi_ops.policy.normalizer import Normalizer
 from umi_ops.policy.representation import action_errors, actions_to_poses, check_repr, mat_to_pose9d
+from umi_ops.policy.rng import seeded
 
 __all__ = ["EMA", "STATE_FILE", "TrainConfig", "TrainResult", "relative_equivalent", "train"]
 
@@ -85,6 +87,8 @@ class TrainResult:
     n_val_samples: int
     policy: DiffusionPolicy  # EMA weights (raw when ema=False), eval mode
     model: DiffusionPolicy  # raw trained weights
+    world_size: int = 1  # processes that trained it (torchrun)
+    param_digest: str = ""  # sha256 of the raw weights, the same on every process (checked across them)
 
     @property
     def final_loss(self) -> float:
@@ -175,11 +179,40 @@ def _device(cfg: TrainConfig, d: _Dist) -> torch.device:
     return torch.device("cuda", d.local_rank) if torch.cuda.is_available() else torch.device("cpu")
 
 
+def param_digest(model: nn.Module) -> str:
+    """sha256 over the model's parameters and buffers (names and bytes, in state-dict order)."""
+    h = hashlib.sha256()
+    for name, t in model.state_dict().items():
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _agreed_digest(model: nn.Module, d: _Dist) -> str:
+    """This process's :func:`param_digest`, checked against every other process's (a RuntimeError naming the
+    ranks that differ: DistributedDataParallel must keep them in step)."""
+    mine = param_digest(model)
+    if d.world == 1:
+        return mine
+    every: list[str | None] = [None] * d.world
+    dist.all_gather_object(every, mine)
+    odd = [r for r, x in enumerate(every) if x != every[0]]
+    if odd:
+        raise RuntimeError(f"parameters differ across processes after training: ranks {odd} differ from rank 0")
+    return mine
+
+
 def _step_generator(seed: int, stream: int, step: int, device: torch.device) -> torch.Generator:
-    """The noise / augmentation generator of one step: a function of (seed, stream, step) only;
-    stream 0 is validation, 1 + rank each training process."""
-    s = int(np.random.SeedSequence([seed, stream, step]).generate_state(1, dtype=np.uint64)[0])
-    return torch.Generator(device=device).manual_seed(s)
+    """The generator of one validation batch: a function of (seed, stream 0, batch) only."""
+    return seeded(seed, stream, step, device=device)
+
+
+def _sample_generators(seed: int, step: int, batch: int, d: _Dist, device: torch.device) -> list[torch.Generator]:
+    """One generator per sample of this process's batch at ``step``: a function of (seed, the sample's place in
+    the global batch, step) only. This process's ``j``-th sample is place ``j * world + rank`` of the global batch
+    (the :class:`DistributedSampler` deals the epoch's order out in turn), so ``world`` processes of ``batch``
+    samples draw exactly what one process with the global batch draws (stream 0 is validation)."""
+    return [seeded(seed, 1 + j * d.world + d.rank, step, device=device) for j in range(batch)]
 
 
 def relative_equivalent(action: Tensor, action_repr: str, n_robots: int) -> Tensor:
@@ -369,7 +402,8 @@ def _loaders(train_ds: PolicyDataset, val_ds: PolicyDataset | None, cfg: TrainCo
                         generator=torch.Generator().manual_seed(cfg.seed))
     val_loader = None
     if val_ds is not None and len(val_ds) > 0 and d.main:
-        val_loader = DataLoader(val_ds, batch_size=batch_size, shuffle=False, num_workers=cfg.num_workers,
+        # the global batch: the figures of N processes are those of one process with N times the batch
+        val_loader = DataLoader(val_ds, batch_size=batch_size * d.world, shuffle=False, num_workers=cfg.num_workers,
                                 pin_memory=pin)
     return sampler, loader, val_loader, batch_size
 
@@ -513,7 +547,7 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
             sampler.set_epoch(epoch)
             sampler.skip = within * batch_size
             for batch in loader:
-                gen = _step_generator(cfg.seed, 1 + d.rank, step, device)
+                gen = _sample_generators(cfg.seed, step, batch_size, d, device)
                 batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
                 with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=amp):
                     loss = ddp(batch, generator=gen)
@@ -558,6 +592,7 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
     finally:
         bar.close()
     loop_s = time.perf_counter() - t_loop
+    digest = _agreed_digest(model, d)
     final = ema.model if ema is not None else model
     if not (out / MODEL_FILE).is_file() or not (out / CONFIG_FILE).is_file():
         save(step)  # resumed at max_steps: nothing ran, make sure the checkpoint is there
@@ -566,6 +601,6 @@ def _train(dataset_dir: Path, out: Path, cfg: TrainConfig, progress: bool,
         samples_per_s=n_samples / loop_s if loop_s > 0 and n_samples else 0.0,
         wall_s=time.perf_counter() - t_start, n_train_episodes=len(train_eps), n_val_episodes=len(val_eps),
         n_train_samples=len(train_ds), n_val_samples=len(val_ds) if val_ds is not None else 0,
-        policy=final.eval(), model=model,
+        policy=final.eval(), model=model, world_size=d.world, param_digest=digest,
     )
 

@@ -21,6 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from umi_ops.policy.rng import Randomness, rand
+
 __all__ = [
     "CLIP_MEAN",
     "CLIP_STD",
@@ -37,14 +39,8 @@ CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
-def _rand(n: int, generator: torch.Generator | None, device: torch.device) -> Tensor:
-    """``n`` uniforms in [0, 1), drawn on the generator's device and moved to ``device``."""
-    gen_device = generator.device if generator is not None else torch.device("cpu")
-    return torch.rand(n, generator=generator, device=gen_device).to(device)
-
-
-def _uniform(n: int, lo: float, hi: float, generator: torch.Generator | None, device: torch.device) -> Tensor:
-    return lo + (hi - lo) * _rand(n, generator, device)
+def _uniform(n: int, lo: float, hi: float, generator: Randomness, device: torch.device) -> Tensor:
+    return lo + (hi - lo) * rand(n, generator, device)
 
 
 def _rgb_to_hsv(rgb: Tensor) -> Tensor:
@@ -86,7 +82,8 @@ class ImageAugment(nn.Module):
     own random window offset, rotation in ``[-rotation_deg, rotation_deg]`` and jitter factors
     (brightness, contrast, saturation in ``[1 - j, 1 + j]``, hue shift in ``[-j, j]``, applied in that
     order); in eval mode the centred window, no rotation and no jitter. Randomness comes only from
-    ``generator`` (or torch's global generator when ``None``).
+    ``generator``: one for the batch, or one per sample (:mod:`umi_ops.policy.rng`; torch's global generator
+    when ``None``).
     """
 
     def __init__(
@@ -106,7 +103,7 @@ class ImageAugment(nn.Module):
         self.rotation_deg = rotation_deg
         self.color_jitter = tuple(color_jitter)
 
-    def forward(self, x: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    def forward(self, x: Tensor, generator: Randomness = None) -> Tensor:
         n, dev = x.shape[0], x.device
         s = self.crop_ratio
         if self.training:
