@@ -21,6 +21,9 @@ def run(
     all_scenes: Annotated[bool, typer.Option("--all", help="Every complete scene.")] = False,
     root: Annotated[Path | None, typer.Option("--data-root", help="Data root (default $UMI_DATA).")] = None,
     verbose: Annotated[bool, typer.Option("--verbose", help="Also print Dagster's own log.")] = False,
+    scheduler: Annotated[str | None, typer.Option(
+        help="A Dask scheduler (tcp://host:8786): run each stage as a task on its workers (README \"Scaling "
+             "out\"); default: in this process.")] = None,
 ) -> None:
     """Materialize every per-scene asset of SCENE through Dagster, then rebuild the catalog; prints a line per
     stage and per video."""
@@ -49,7 +52,8 @@ def run(
     failed = 0
     for s in scenes:
         typer.echo(f"materializing {s} ...", err=True)
-        res = materialize_scene(s, instance, say=lambda line: typer.echo(line, err=True), verbose=verbose, root=r)
+        res = materialize_scene(s, instance, say=lambda line: typer.echo(line, err=True), verbose=verbose, root=r,
+                                scheduler=scheduler)
         failed += not res.success
         status = "ok" if res.success else f"FAILED ({', '.join(res.failed_steps)})"
         checks = f"; failed checks: {', '.join(res.failed_checks)}" if res.failed_checks else ""

@@ -15,7 +15,7 @@ from pipelines.assets.slam import camera_calibration, localized_trajectories, sc
 from pipelines.assets.training import trained_checkpoint
 from pipelines.checks import CHECKS
 from pipelines.io import ParquetIOManager
-from pipelines.jobs import catalog_job, dataset_job, evaluation_job, scene_job, training_job
+from pipelines.jobs import catalog_job, dataset_job, evaluation_job, scene_job, scene_job_dask, training_job
 from pipelines.resources import UmiData
 from pipelines.sensors import catalog_after_scene_run, dataset_automation, scene_folder_sensor
 
@@ -24,7 +24,7 @@ defs = Definitions(
             localized_trajectories, filtered_episodes, episode_catalog, training_dataset, trained_checkpoint,
             policy_evaluation],
     asset_checks=CHECKS,
-    jobs=[scene_job, catalog_job, dataset_job, training_job, evaluation_job],
+    jobs=[scene_job, scene_job_dask, catalog_job, dataset_job, training_job, evaluation_job],
     sensors=[scene_folder_sensor, catalog_after_scene_run, dataset_automation],
     resources={"umi": UmiData(), "parquet_io": ParquetIOManager()},
 )

@@ -2,10 +2,17 @@
 
 from dagster import AssetSelection, define_asset_job
 
+from pipelines.dask import dask_executor
+
+SCENE_ASSETS = AssetSelection.groups("ingest", "markers", "slam", "episodes")
+
 scene_job = define_asset_job(
-    "scene_job",
-    selection=AssetSelection.groups("ingest", "markers", "slam", "episodes"),
-    description="Materialize every per-scene asset of one scene.",
+    "scene_job", selection=SCENE_ASSETS, description="Materialize every per-scene asset of one scene.",
+)
+scene_job_dask = define_asset_job(
+    "scene_job_dask", selection=SCENE_ASSETS, executor_def=dask_executor,
+    description="scene_job with each step a task on a Dask cluster (run config execution.config.scheduler: the "
+                "scheduler's address; a local cluster when none is given). `umi run --scheduler`.",
 )
 catalog_job = define_asset_job(
     "catalog_job", selection=AssetSelection.groups("catalog"), description="Rebuild $UMI_DATA/catalog.duckdb."

@@ -24,13 +24,39 @@ class SceneRun:
     failed_checks: list[str] = field(default_factory=list)
 
 
+#: the environment variable naming the PostgreSQL database of the Dagster instance (SQLite when unset)
+PG_ENV = "UMI_DAGSTER_PG"
+PG_SCHEME = "postgresql+psycopg2://"
+
+
+def instance_yaml(postgres: bool) -> str:
+    """The ``dagster.yaml`` :func:`instance_for` writes into a new ``$DAGSTER_HOME``: telemetry off; run, event and
+    schedule storage in PostgreSQL at the URL in ``$UMI_DAGSTER_PG`` when ``postgres`` (read when the instance
+    loads, so the password stays out of the file), else Dagster's SQLite files in the folder."""
+    text = "telemetry:\n  enabled: false\n"
+    if postgres:
+        text += f"storage:\n  postgres:\n    postgres_url:\n      env: {PG_ENV}\n"
+    return text
+
+
 def instance_for(root: Path) -> DagsterInstance:
-    """The persistent instance at ``$DAGSTER_HOME`` (default ``<root>/dagster_home``, created with telemetry off)."""
+    """The persistent instance at ``$DAGSTER_HOME`` (default ``<root>/dagster_home``). A new home gets
+    :func:`instance_yaml`: PostgreSQL storage when ``$UMI_DAGSTER_PG`` is set, SQLite otherwise."""
+    from umi_ops.artifacts import write_text_atomic
+
     home = Path(os.environ.get("DAGSTER_HOME") or Path(root).resolve() / "dagster_home")
     home.mkdir(parents=True, exist_ok=True)
     cfg = home / "dagster.yaml"
+    url = os.environ.get(PG_ENV, "")
+    postgres = bool(url)
+    if postgres and not url.startswith(PG_SCHEME):
+        raise ValueError(f"${PG_ENV} must be a {PG_SCHEME}USER:PASSWORD@HOST:PORT/DATABASE URL (Dagster's PostgreSQL "
+                         f"storage needs the psycopg2 driver), got {url.split('://')[0]}://...")
     if not cfg.exists():
-        cfg.write_text("telemetry:\n  enabled: false\n")
+        write_text_atomic(cfg, instance_yaml(postgres))
+    elif postgres and "postgres" not in cfg.read_text():
+        raise ValueError(f"{cfg}: ${PG_ENV} is set but this instance keeps its runs in SQLite; point DAGSTER_HOME at "
+                         f"a new folder (umi writes a PostgreSQL dagster.yaml there) or add a postgres storage to it")
     return DagsterInstance.from_config(str(home))
 
 
@@ -84,9 +110,27 @@ def watching(instance: DagsterInstance, run_id: str, label: str, say: Say | None
     stop = threading.Event()
     seen, started = 0, {}
 
+    resolved: list[str] = []
+
+    def current_id() -> str | None:
+        """``run_id``, or the run tagged ``umi/request=run_id`` (a run execute_job started under its own id)."""
+        if not resolved:
+            if instance.has_run(run_id):
+                resolved.append(run_id)
+            else:
+                from dagster import RunsFilter
+
+                runs = instance.get_runs(RunsFilter(tags={REQUEST_TAG: run_id}), limit=1)
+                if runs:
+                    resolved.append(runs[0].run_id)
+        return resolved[0] if resolved else None
+
     def drain() -> None:
         nonlocal seen
-        logs = instance.all_logs(run_id)
+        rid = current_id()
+        if rid is None:
+            return
+        logs = instance.all_logs(rid)
         for entry in logs[seen:]:
             line = progress_line(label, entry, started)
             if line is not None:
@@ -107,11 +151,40 @@ def watching(instance: DagsterInstance, run_id: str, label: str, say: Say | None
         drain()
 
 
+#: the scene job whose steps run on a Dask cluster (``pipelines.jobs.scene_job_dask``)
+DASK_JOB = "scene_job_dask"
+
+
+def _run_scene_job(scene: str, instance: DagsterInstance, run_config: dict[str, Any], run_id: str,
+                   scheduler: str | None) -> Any:
+    """``scene_job`` for ``scene``: in this process, or with ``scheduler`` (a Dask scheduler address) the same
+    assets as ``scene_job_dask``, each step a task on that cluster's workers (Dagster's Dask executor)."""
+    from pipelines.definitions import defs
+
+    if scheduler is None:
+        return defs.resolve_job_def("scene_job").execute_in_process(
+            instance=instance, partition_key=scene, raise_on_error=False, run_id=run_id, run_config=run_config)
+    from dagster import execute_job
+    from dagster._core.definitions.reconstruct import ReconstructableRepository
+
+    job = ReconstructableRepository.for_module("pipelines.definitions", "defs").get_reconstructable_job(DASK_JOB)
+    cluster = {"execution": {"config": {"scheduler": scheduler}}}
+    return execute_job(job, instance, run_config={**run_config, **cluster}, raise_on_error=False,
+                       tags={"dagster/partition": scene, REQUEST_TAG: run_id})
+
+
+#: a tag naming the run a caller asked for (Dagster's execute_job picks its own run id)
+REQUEST_TAG = "umi/request"
+
+
 def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = None,
-                      verbose: bool = False, root: Path | None = None) -> SceneRun:
+                      verbose: bool = False, root: Path | None = None, scheduler: str | None = None) -> SceneRun:
     """Register ``scene`` as a partition if needed, run ``scene_job`` for it, then ``catalog_job``. ``say``
     gets a line per stage and per video as the run goes; Dagster's own log reaches the console only with
-    ``verbose`` (it is always in the run's event log, in the UI). ``root``: the data root (None: ``$UMI_DATA``)."""
+    ``verbose`` (it is always in the run's event log, in the UI). ``root``: the data root (None: ``$UMI_DATA``).
+    ``scheduler``: a Dask scheduler address (``tcp://host:8786``) to run the scene's steps on its workers (every
+    worker must see the same data root and Dagster instance); None runs them in this process. The catalog is
+    rebuilt here either way (its DuckDB file has one writer)."""
     from pipelines.definitions import defs
 
     run_config = {**data_config(root), **({} if verbose else QUIET)}
@@ -122,12 +195,14 @@ def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = N
     run_id = make_new_run_id()
     t0 = time.perf_counter()
     with watching(instance, run_id, scene, say):
-        result = defs.resolve_job_def("scene_job").execute_in_process(
-            instance=instance, partition_key=scene, raise_on_error=False, run_id=run_id, run_config=run_config,
-        )
+        result = _run_scene_job(scene, instance, run_config, run_id, scheduler)
     if say is not None:
         say(f"{scene} | scene_job {'done' if result.success else 'FAILED'} in {time.perf_counter() - t0:.0f} s")
     failed = [e.step_key or "?" for e in result.all_events if e.is_step_failure]
+    if not result.success and not failed:  # the run failed outside any step (executor, cluster): say why
+        failed = [f"run: {e.message}" + (f": {e.event_specific_data.error.message.strip().splitlines()[-1]}"
+                                         if getattr(e.event_specific_data, "error", None) else "")
+                  for e in result.all_events if e.event_type_value == "PIPELINE_FAILURE"] or ["run"]
     checks = [
         e.asset_check_evaluation_data.check_name
         for e in result.all_events

@@ -11,12 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from pipelines.cli import app
+from tests.fixtures.sessions import artifact_digests as _digests
 from umi_ops.catalog import query
-
-
-def _digests(root: Path, scene: str) -> dict[str, str]:
-    files = sorted((root / "artifacts").glob(f"*/{scene}.parquet")) + sorted((root / "artifacts").glob(f"*/{scene}/*.parquet"))
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
 
 def _root_with(session, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
