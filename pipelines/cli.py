@@ -143,7 +143,10 @@ def ui(
 
     r = data_root(root).resolve()
     env = {**os.environ, "UMI_DATA": str(r), "DAGSTER_HOME": os.environ.get("DAGSTER_HOME") or str(r / "dagster_home")}
-    Path(env["DAGSTER_HOME"]).mkdir(parents=True, exist_ok=True)
+    from pipelines.run import instance_for
+
+    os.environ["DAGSTER_HOME"] = env["DAGSTER_HOME"]  # the process is replaced by dagster dev right below
+    instance_for(r).dispose()  # a new home gets its dagster.yaml (PostgreSQL when $UMI_DAGSTER_PG is set)
     typer.echo(f"UMI_DATA={r} DAGSTER_HOME={env['DAGSTER_HOME']}")
     typer.echo(f"lineage, every group open: http://127.0.0.1:{port}{lineage_link()}")
     dagster = shutil.which("dagster", path=str(Path(sys.executable).parent)) or "dagster"

@@ -86,7 +86,10 @@ def postgres_url() -> Iterator[str]:
         os.chown(folder, pw.pw_uid, pw.pw_gid)
         as_user = ["runuser", "-u", "postgres", "--"]
     data, port = folder / "data", free_port()
-    run = lambda *cmd: subprocess.run([*as_user, *map(str, cmd)], check=True, capture_output=True)  # noqa: E731
+
+    def run(*cmd: object) -> None:
+        subprocess.run([*as_user, *map(str, cmd)], check=True, capture_output=True)
+
     run(pg / "initdb", "-D", data, "-U", "umi", "--auth=trust", "--no-sync")
     run(pg / "pg_ctl", "-D", data, "-l", folder / "server.log", "-w", "-o",
         f"-p {port} -k {folder} -c listen_addresses=127.0.0.1 -c fsync=off", "start")

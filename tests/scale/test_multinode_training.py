@@ -7,9 +7,7 @@ from __future__ import annotations
 import json
 import os
 import re
-import socket
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -17,21 +15,15 @@ import torch
 from safetensors.torch import load_file
 
 from tests.policy.test_ddp import write_dataset
+from tests.scale.conftest import BIN, free_port
 from umi_ops.policy.checkpoint import CONFIG_FILE, MODEL_FILE
 from umi_ops.policy.train import STATE_FILE
 
-BIN = Path(sys.executable).parent
 TINY = ["--max-steps", "4", "--warmup-steps", "1", "--val-every", "2", "--checkpoint-every", "2", "--snapshot-every", "2",
         "--val-fraction", "0.34", "--action-horizon", "8", "--n-action-steps", "4", "--seed", "5", "--no-progress",
         "--policy-override", "encoder_width=16", "--policy-override", "lowdim_embed_dim=8",
         "--policy-override", "unet_channels=[16,32]", "--policy-override", "step_embed_dim=16"]
 DIGEST = re.compile(r"rank (\d) of 2: 4 steps, parameters sha256 ([0-9a-f]{64})")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _env() -> dict[str, str]:
@@ -58,7 +50,7 @@ def test_torchrun_two_nodes_match_one_process_on_the_global_batch(tmp_path: Path
                          check=False)
     assert one.returncode == 0, one.stderr[-3000:]
 
-    port = _free_port()
+    port = free_port()
     nodes = [subprocess.Popen(
         [str(BIN / "torchrun"), "--nnodes", "2", "--nproc-per-node", "1", "--rdzv-backend", "c10d",
          "--rdzv-endpoint", f"127.0.0.1:{port}", "--rdzv-id", "umi-test", "--no-python", str(BIN / "umi"), "train",
