@@ -13,6 +13,8 @@ from umi_ops.artifacts import data_root
 from umi_ops.cli import make_app
 
 if TYPE_CHECKING:
+    from dagster import DagsterInstance
+
     from umi_ops.policy.train import TrainResult
 
 
@@ -24,11 +26,14 @@ def run(
     scheduler: Annotated[str | None, typer.Option(
         help="A Dask scheduler (tcp://host:8786): run each stage as a task on its workers (README \"Scaling "
              "out\"); default: in this process.")] = None,
+    wait: Annotated[bool, typer.Option("--wait", help="With --all: wait for the queued runs (starting a Dagster "
+                                                     "daemon if none runs), showing overall progress.")] = False,
+    in_process: Annotated[bool, typer.Option("--in-process", help="With --all: run the scenes one after another "
+                                                                  "in this process instead of the queue.")] = False,
 ) -> None:
     """Materialize every per-scene asset of SCENE through Dagster, then rebuild the catalog; prints a line per
-    stage and per video."""
-
-    from umi_ops.catalog import format_table, query
+    stage and per video. --all puts one run per complete scene in the instance's queue (run in parallel by the
+    Dagster daemon, as many at once as its dagster.yaml allows)."""
     from umi_ops.scenes import is_complete, list_scenes, look
 
     r = data_root(root)
@@ -46,23 +51,76 @@ def run(
             typer.echo(f"error: {r / 'sessions' / scene / 'raw_videos'} does not exist", err=True)
             raise typer.Exit(2)
         scenes = [scene]
-    from pipelines.run import instance_for, materialize_scene
+    from pipelines.run import instance_for
 
     instance = instance_for(r)
+    if all_scenes and not in_process and scheduler is None:
+        raise typer.Exit(_run_queued(instance, scenes, r, wait))
     failed = 0
     for s in scenes:
-        typer.echo(f"materializing {s} ...", err=True)
-        res = materialize_scene(s, instance, say=lambda line: typer.echo(line, err=True), verbose=verbose, root=r,
-                                scheduler=scheduler)
-        failed += not res.success
-        status = "ok" if res.success else f"FAILED ({', '.join(res.failed_steps)})"
-        checks = f"; failed checks: {', '.join(res.failed_checks)}" if res.failed_checks else ""
-        typer.echo(f"{s}: {status}{checks} (run {res.run_id})")
-        if res.success:
-            cols, rows = query(r, "SELECT role, status, count(*) AS videos, round(sum(duration_s), 1) AS seconds "
-                                  f"FROM videos WHERE scene = '{s}' GROUP BY ALL ORDER BY ALL")
-            typer.echo(format_table(cols, rows))
+        failed += not _run_here(instance, s, r, verbose, scheduler)
     raise typer.Exit(1 if failed else 0)
+
+
+def _scene_summary(r: Path, scene: str, ok: bool, run_id: str, why: str = "") -> None:
+    from umi_ops.catalog import format_table, query
+
+    typer.echo(f"{scene}: {'ok' if ok else f'FAILED ({why})'} (run {run_id})")
+    if ok:
+        cols, rows = query(r, "SELECT role, status, count(*) AS videos, round(sum(duration_s), 1) AS seconds "
+                              f"FROM videos WHERE scene = '{scene}' GROUP BY ALL ORDER BY ALL")
+        typer.echo(format_table(cols, rows))
+
+
+def _run_here(instance: "DagsterInstance", scene: str, r: Path, verbose: bool, scheduler: str | None) -> bool:
+    from pipelines.run import materialize_scene
+
+    typer.echo(f"materializing {scene} ...", err=True)
+    res = materialize_scene(scene, instance, say=lambda line: typer.echo(line, err=True), verbose=verbose, root=r,
+                            scheduler=scheduler)
+    checks = f"; failed checks: {', '.join(res.failed_checks)}" if res.failed_checks else ""
+    _scene_summary(r, scene, res.success, res.run_id + checks if res.success else res.run_id,
+                   ", ".join(res.failed_steps) + checks)
+    return res.success
+
+
+def _run_queued(instance: "DagsterInstance", scenes: list[str], r: Path, wait: bool) -> int:
+    """--all through the queue: submit one run per scene; with ``wait``, follow them (a daemon started for it if
+    none runs), rebuild the catalog once here (its one writer), and print each scene's summary."""
+    from pipelines.queue import (
+        daemon,
+        daemon_running,
+        run_slots,
+        submit_scenes,
+        wait_for_runs,
+        workers_per_run,
+    )
+    from pipelines.run import rebuild_catalog
+
+    if not scenes:
+        typer.echo("no complete scene to run")
+        return 0
+    runs = submit_scenes(instance, scenes, r)
+    typer.echo(f"queued {len(runs)} scene runs ({run_slots(instance)} at once, {workers_per_run(instance)} worker(s) "
+               f"per stage): " + ", ".join(f"{s} {rid}" for s, rid in runs.items()), err=True)
+    if not wait:
+        if not daemon_running(instance):
+            typer.echo("no Dagster daemon is running for this instance: the runs wait in the queue until one does "
+                       "(`umi ui`, or `dagster-daemon run -m pipelines.definitions`), or re-run with --wait", err=True)
+        return 0
+    with daemon(instance, r / "logs" / "dagster_daemon.log") as started:
+        if started:
+            typer.echo(f"started a Dagster daemon for the queue (log {r / 'logs' / 'dagster_daemon.log'})", err=True)
+        outcomes = wait_for_runs(instance, runs, say=lambda line: typer.echo(line, err=True))
+    ok = [o for o in outcomes if o.status == "SUCCESS"]
+    if ok:
+        cat = rebuild_catalog(instance, r)
+        if not cat.success:
+            typer.echo(f"catalog FAILED: {'; '.join(cat.failed_steps)}", err=True)
+            return 1
+    for o in outcomes:
+        _scene_summary(r, o.scene, o.status == "SUCCESS", o.run_id, o.status.lower())
+    return 0 if len(ok) == len(outcomes) else 1
 
 
 def dataset(

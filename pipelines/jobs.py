@@ -3,6 +3,7 @@
 from dagster import AssetSelection, define_asset_job
 
 from pipelines.dask import dask_executor
+from pipelines.queue import HEAVY_TAG
 
 SCENE_ASSETS = AssetSelection.groups("ingest", "markers", "slam", "episodes")
 
@@ -22,7 +23,7 @@ dataset_job = define_asset_job(
     description="Build the training dataset (zarr + LeRobot) from the catalog's selected episodes.",
 )
 training_job = define_asset_job(
-    "training_job", selection=AssetSelection.groups("training"),
+    "training_job", selection=AssetSelection.groups("training"), tags={HEAVY_TAG: "training"},
     description="Train (or resume) the Diffusion Policy on the training dataset (never automatic).",
 )
 evaluation_job = define_asset_job(

@@ -32,11 +32,14 @@ PG_SCHEME = "postgresql+psycopg2://"
 def instance_yaml(postgres: bool) -> str:
     """The ``dagster.yaml`` :func:`instance_for` writes into a new ``$DAGSTER_HOME``: telemetry off; run, event and
     schedule storage in PostgreSQL at the URL in ``$UMI_DAGSTER_PG`` when ``postgres`` (read when the instance
-    loads, so the password stays out of the file), else Dagster's SQLite files in the folder."""
+    loads, so the password stays out of the file), else Dagster's SQLite files in the folder; the run queue's
+    limits (:func:`pipelines.queue.queue_yaml`)."""
     text = "telemetry:\n  enabled: false\n"
     if postgres:
         text += f"storage:\n  postgres:\n    postgres_url:\n      env: {PG_ENV}\n"
-    return text
+    from pipelines.queue import queue_yaml, queued_runs_limit
+
+    return text + queue_yaml(queued_runs_limit())
 
 
 def instance_for(root: Path) -> DagsterInstance:
@@ -185,7 +188,6 @@ def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = N
     ``scheduler``: a Dask scheduler address (``tcp://host:8786``) to run the scene's steps on its workers (every
     worker must see the same data root and Dagster instance); None runs them in this process. The catalog is
     rebuilt here either way (its DuckDB file has one writer)."""
-    from pipelines.definitions import defs
 
     run_config = {**data_config(root), **({} if verbose else QUIET)}
 
@@ -210,13 +212,23 @@ def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = N
     ]
     run = SceneRun(scene, result.success, result.run_id, failed, checks)
     if result.success:
-        cat_id = make_new_run_id()
-        with watching(instance, cat_id, "catalog", say):
-            cat = defs.resolve_job_def("catalog_job").execute_in_process(
-                instance=instance, raise_on_error=False, run_id=cat_id, run_config=run_config)
+        cat = rebuild_catalog(instance, root, say, verbose)
         run.success = cat.success
-        run.failed_steps += [e.step_key or "?" for e in cat.all_events if e.is_step_failure]
+        run.failed_steps += cat.failed_steps
     return run
+
+
+def rebuild_catalog(instance: DagsterInstance, root: Path | None = None, say: Say | None = None,
+                    verbose: bool = False) -> SceneRun:
+    """Run ``catalog_job`` here (the DuckDB catalog's one writer) on the data root ``root``."""
+    from pipelines.definitions import defs
+
+    cat_id = make_new_run_id()
+    with watching(instance, cat_id, "catalog", say):
+        cat = defs.resolve_job_def("catalog_job").execute_in_process(
+            instance=instance, raise_on_error=False, run_id=cat_id,
+            run_config={**data_config(root), **({} if verbose else QUIET)})
+    return SceneRun("catalog", cat.success, cat_id, [e.step_key or "?" for e in cat.all_events if e.is_step_failure])
 
 
 def materialize_asset_job(instance: DagsterInstance, job: str, asset: str, config: dict[str, object],

@@ -28,7 +28,8 @@ def tag_detections(
     def progress(video_id: str, done: int, total: int) -> None:
         context.log.info(f"{scene}: tags of {video_id} ({done}/{total} videos)")
 
-    table = detect_scene(umi.scene_dir(scene), video_timestamps["videos"], progress=progress, intrinsics=intrinsics)
+    table = detect_scene(umi.scene_dir(scene), video_timestamps["videos"], progress=progress, intrinsics=intrinsics,
+                         **umi.workers_kw())
     ids = table.column("tag_id").to_pylist()
     per_tag = sorted({i: ids.count(i) for i in set(ids)}.items())
     return Output(table, metadata={

@@ -30,11 +30,11 @@ def camera_calibration(context: AssetExecutionContext, umi: UmiData, raw_videos:
                                    "rms_px": float(r["rms_px"] or -1)})
 
 
-def _slam_config(camera_calibration: pa.Table) -> "SlamConfig":
+def _slam_config(camera_calibration: pa.Table, umi: UmiData) -> "SlamConfig":
     from umi_ops.slam.stage import SlamConfig, calibrated_camera
 
     intr, folder = calibrated_camera(camera_calibration)
-    return SlamConfig(intrinsics=intr, calibration_dir=folder)
+    return SlamConfig(intrinsics=intr, calibration_dir=folder, **umi.workers_kw())
 
 
 @asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io")
@@ -50,7 +50,7 @@ def scene_map(
     tmp.mkdir(parents=True, exist_ok=True)
     vt = video_timestamps
     out = map_scene(scene, umi.scene_dir(scene), vt["videos"], vt["frames"], vt["imu"], map_dir, work_root=tmp,
-                    config=_slam_config(camera_calibration), progress=lambda m: context.log.info(f"{scene}: {m}"))
+                    config=_slam_config(camera_calibration, umi), progress=lambda m: context.log.info(f"{scene}: {m}"))
     s = out["map_summary"].to_pylist()[0]
     if s["status"] != "ok":
         context.log.error(f"{scene}: mapping failed: {s['reason']}")
@@ -80,7 +80,7 @@ def localized_trajectories(
     vt = video_timestamps
     folder = umi.path / "artifacts" / names.LOCALIZED_TRAJECTORIES / scene
     out = localize_scene(scene, umi.scene_dir(scene), vt["videos"], vt["frames"], vt["imu"], scene_map["map_summary"],
-                         folder / "camera_trajectories", config=_slam_config(camera_calibration),
+                         folder / "camera_trajectories", config=_slam_config(camera_calibration, umi),
                          progress=lambda v, d, n: context.log.info(f"{scene}: localized {v} ({d}/{n} videos)"))
     loc = out["localization"]
     for r in loc.to_pylist():

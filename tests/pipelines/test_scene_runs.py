@@ -259,9 +259,27 @@ def test_umi_run_all_skips_scenes_still_being_copied(data_root: Path) -> None:
     copying = data_root / "sessions" / "copying" / "raw_videos"
     copying.mkdir(parents=True)
     (copying / ".GH010001.MP4.partial").write_bytes(b"half")
-    r = CliRunner().invoke(app, ["run", "--all"])
+    shutil.copytree(data_root / "sessions" / "first", data_root / "sessions" / "second")
+    r = CliRunner().invoke(app, ["run", "--all", "--wait"])  # through the queue, a daemon started for it
     assert r.exit_code == 0, r.output
-    assert "skip copying: still being copied" in r.output and "first: ok" in r.output
+    assert "skip copying: still being copied" in r.output
+    assert "first: ok" in r.output and "second: ok" in r.output
+    assert "queued 2 scene runs" in r.output and "| success (2/2 scenes done" in r.output
+    # the queue ran them side by side, each stage with its share of the cores
+    from dagster import DagsterRunStatus, RunsFilter
+
+    from pipelines.queue import run_slots, workers_per_run
+    from pipelines.run import instance_for
+
+    instance = instance_for(data_root)
+    assert "max_concurrent_runs" in (Path(instance.root_directory) / "dagster.yaml").read_text()
+    records = instance.get_run_records(RunsFilter(job_name="scene_job", statuses=[DagsterRunStatus.SUCCESS]))
+    assert sorted(rec.dagster_run.tags["umi/scene"] for rec in records) == ["first", "second"]
+    workers = {rec.dagster_run.run_config["resources"]["umi"]["config"]["workers"] for rec in records}
+    assert workers == {workers_per_run(instance)}
+    if run_slots(instance) >= 2:
+        a, b = sorted(records, key=lambda rec: rec.start_time or 0)
+        assert b.start_time is not None and a.end_time is not None and b.start_time < a.end_time
 
 
 def test_bimanual_demo_whose_pair_is_missing_is_rejected_with_the_file(
