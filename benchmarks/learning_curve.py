@@ -36,16 +36,20 @@ from umi_ops.policy.train import TrainConfig, train
 OUT = Path(__file__).parent / "out" / "learning_curve"
 
 
-def recipe_config(steps: int, snapshot_every: int, demos: int, seed: int) -> TrainConfig:
+def recipe_config(steps: int, snapshot_every: int, demos: int, seed: int, action_repr: str = "relative") -> TrainConfig:
     """The training settings of ``make policy`` (the Makefile's ``umi train`` line)."""
     return TrainConfig(preset="cpu", max_steps=steps, batch_size=32, lr=1e-3, warmup_steps=200, val_every=snapshot_every,
                        checkpoint_every=100, val_fraction=0.1, snapshot_every=snapshot_every, seed=seed,
-                       train_episodes_limit=demos or None, policy_overrides={"noise_samples": 4})
+                       train_episodes_limit=demos or None, policy_overrides={"noise_samples": 4},
+                       action_repr=action_repr)
 
 
-def evaluate(ckpt: Path, robot: str, episodes: int, seed: int, root: Path | None) -> dict[str, Any]:
+def evaluate(ckpt: Path, robot: str, episodes: int, seed: int, root: Path | None,
+             latency_matching: bool = True) -> dict[str, Any]:
+    """``episodes`` seeded closed-loop episodes of the checkpoint on ``robot``: successes and each one's detail."""
     runner = LearnedRunner(ckpt)
-    cfg = RolloutConfig(task="cup_arrangement", robot=robot, policy=str(ckpt), seed=seed)
+    cfg = RolloutConfig(task="cup_arrangement", robot=robot, policy=str(ckpt), seed=seed,
+                        latency_matching=latency_matching)
     res = run_evaluation(cfg, episodes, [latency_for(robot, root)], runner)
     return {"success": sum(bool(r.row["success"]) for r in res), "episodes": len(res),
             "details": json.dumps([r.row["detail"] for r in res])}

@@ -55,13 +55,26 @@ def queue_yaml(max_runs: int) -> str:
 
 def run_slots(instance: DagsterInstance) -> int:
     """How many runs the instance's queue runs at once (1 when it has no limit set)."""
-    limit = instance.get_concurrency_config().run_queue_config.max_concurrent_runs  # type: ignore[union-attr]
-    return max(1, int(limit)) if limit is not None and int(limit) > 0 else 1
+    queue = instance.get_concurrency_config().run_queue_config  # None: the instance has no run queue
+    limit = queue.max_concurrent_runs if queue is not None else None
+    return int(limit) if limit is not None and int(limit) > 0 else 1
 
 
 def workers_per_run(instance: DagsterInstance) -> int:
     """A stage's worker processes in a queued run: the cores shared among the runs that run at once."""
     return max(1, (os.cpu_count() or 1) // run_slots(instance))
+
+
+def queued_run_config(instance: DagsterInstance, root: Path | None) -> dict[str, Any]:
+    """Run config of a queued scene run: the data root (None: ``$UMI_DATA`` where it runs), the stages' share
+    of the cores (:func:`workers_per_run`), the in-process executor."""
+    cfg: dict[str, Any] = data_config(root)
+    cfg.setdefault("resources", {}).setdefault("umi", {}).setdefault("config", {})["workers"] = \
+        workers_per_run(instance)
+    # the run's steps one after another in the run's own process: a process per step would import the stack
+    # (PyAV, pycolmap, gtsam, MuJoCo) again for each; a scene's stages form a chain anyway
+    cfg["execution"] = {"config": {"in_process": {}}}
+    return cfg
 
 
 def submit_scenes(instance: DagsterInstance, scenes: list[str], root: Path | None) -> dict[str, str]:
@@ -83,9 +96,7 @@ def submit_scenes(instance: DagsterInstance, scenes: list[str], root: Path | Non
     name = scenes_partitions.name or "scenes"
     known = set(instance.get_dynamic_partitions(name))
     instance.add_dynamic_partitions(name, [s for s in scenes if s not in known])
-    run_config: dict[str, Any] = {**QUIET, **data_config(root)}
-    run_config.setdefault("resources", {}).setdefault("umi", {}).setdefault("config", {})["workers"] = \
-        workers_per_run(instance)
+    run_config = {**QUIET, **queued_run_config(instance, root)}
     ids: dict[str, str] = {}
     with get_workspace_from_cli_opts(instance, __version__, WorkspaceOpts(module_name=(CODE,))) as workspace:
         location = get_code_location_from_workspace(workspace, None)

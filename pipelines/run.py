@@ -171,7 +171,11 @@ def _run_scene_job(scene: str, instance: DagsterInstance, run_config: dict[str, 
     from dagster._core.definitions.reconstruct import ReconstructableRepository
 
     job = ReconstructableRepository.for_module("pipelines.definitions", "defs").get_reconstructable_job(DASK_JOB)
-    cluster = {"execution": {"config": {"scheduler": scheduler}}}
+    cluster: dict[str, Any] = {"execution": {"config": {"scheduler": scheduler}}}
+    # one process per stage on a worker: a Dask worker thread stands for one core of its machine
+    cluster["resources"] = {**run_config.get("resources", {})}
+    umi = cluster["resources"].setdefault("umi", {"config": {}})
+    cluster["resources"]["umi"] = {"config": {**umi.get("config", {}), "workers": 1}}
     return execute_job(job, instance, run_config={**run_config, **cluster}, raise_on_error=False,
                        tags={"dagster/partition": scene, REQUEST_TAG: run_id})
 

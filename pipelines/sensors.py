@@ -26,6 +26,7 @@ from dagster import (
 from pipelines.assets.ingest import FOLDER_SIGNATURE
 from pipelines.jobs import catalog_job, scene_job
 from pipelines.partitions import scenes_partitions
+from pipelines.queue import SCENE_TAG, queued_run_config
 from pipelines.resources import UmiData
 from umi_ops import names
 from umi_ops.scenes import DEFAULT_SETTLE_S, is_complete, list_scenes, look
@@ -77,7 +78,8 @@ def scene_folder_sensor(context: SensorEvaluationContext, umi: UmiData) -> Senso
             cursor[scene]["requested"] = seen.signature
             context.log.info(f"{scene}: already processed with these files (by umi run or an earlier run)")
         else:
-            runs.append(RunRequest(run_key=f"{scene}:{seen.signature}", partition_key=scene))
+            runs.append(RunRequest(run_key=f"{scene}:{seen.signature}", partition_key=scene, tags={SCENE_TAG: scene},
+                                   run_config=queued_run_config(context.instance, None)))
             cursor[scene]["requested"] = seen.signature
             context.log.info(f"{scene}: complete ({why}), run requested")
     return SensorResult(

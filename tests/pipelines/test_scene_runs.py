@@ -255,16 +255,20 @@ def test_bad_files_are_rows_and_checks_report(data_root: Path) -> None:
     assert "[videos] GH010002.MP4" not in doc.output  # the calibration video is fine
 
 
-def test_umi_run_all_skips_scenes_still_being_copied(data_root: Path) -> None:
+def test_umi_run_all_queues_every_complete_scene(data_root: Path) -> None:
     copying = data_root / "sessions" / "copying" / "raw_videos"
     copying.mkdir(parents=True)
     (copying / ".GH010001.MP4.partial").write_bytes(b"half")
     shutil.copytree(data_root / "sessions" / "first", data_root / "sessions" / "second")
+    from tests.scale.conftest import reference_run
+
+    reference = reference_run(data_root, ("first", "second"))  # in process, then its outputs removed
     r = CliRunner().invoke(app, ["run", "--all", "--wait"])  # through the queue, a daemon started for it
     assert r.exit_code == 0, r.output
     assert "skip copying: still being copied" in r.output
     assert "first: ok" in r.output and "second: ok" in r.output
     assert "queued 2 scene runs" in r.output and "| success (2/2 scenes done" in r.output
+    assert {s: _digests(data_root, s) for s in ("first", "second")} == reference  # the same bytes
     # the queue ran them side by side, each stage with its share of the cores
     from dagster import DagsterRunStatus, RunsFilter
 

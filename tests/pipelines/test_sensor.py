@@ -39,6 +39,9 @@ def test_complete_scene_becomes_partition_and_run(tmp_path: Path, monkeypatch: p
     with DagsterInstance.ephemeral() as instance:
         r1 = _tick(instance, tmp_path, None)
         assert [q.partition_key for q in r1.run_requests] == ["kitchen"]
+        # a queued run: tagged with its scene (one run per scene at a time), its stages sized to share the cores
+        assert r1.run_requests[0].tags["umi/scene"] == "kitchen"
+        assert r1.run_requests[0].run_config["resources"]["umi"]["config"]["workers"] >= 1
         assert instance.get_dynamic_partitions("scenes") == ["kitchen"]
         # Same files: no second run.
         r2 = _tick(instance, tmp_path, r1.cursor)
