@@ -111,7 +111,8 @@ def watching(instance: DagsterInstance, run_id: str, label: str, say: Say | None
         yield
         return
     stop = threading.Event()
-    seen, started = 0, {}
+    cursor: str | None = None
+    started: dict[str, float] = {}
 
     resolved: list[str] = []
 
@@ -129,16 +130,19 @@ def watching(instance: DagsterInstance, run_id: str, label: str, say: Say | None
         return resolved[0] if resolved else None
 
     def drain() -> None:
-        nonlocal seen
+        nonlocal cursor
         rid = current_id()
         if rid is None:
             return
-        logs = instance.all_logs(rid)
-        for entry in logs[seen:]:
-            line = progress_line(label, entry, started)
-            if line is not None:
-                say(line)
-        seen = len(logs)
+        while True:  # only the entries since the last look (a run's log grows to thousands of entries)
+            conn = instance.get_records_for_run(rid, cursor=cursor, limit=1000)
+            for rec in conn.records:
+                line = progress_line(label, rec.event_log_entry, started)
+                if line is not None:
+                    say(line)
+            cursor = conn.cursor
+            if not conn.has_more:
+                return
 
     def loop() -> None:
         while not stop.wait(every_s):
