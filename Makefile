@@ -14,6 +14,7 @@ export DAGSTER_HOME ?= $(UMI_DATA)/dagster_home
 .PHONY: setup system-packages demo policy test test-fast lint clean-data check-exports
 
 setup: system-packages $(STAMP)
+	@test -f $(DAGSTER_HOME)/dagster.yaml || $(BIN)/python -c "from pathlib import Path; from pipelines.run import instance_for; instance_for(Path('$(UMI_DATA)')).dispose()"
 
 system-packages:
 	@missing=""; for p in $(SYS_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
