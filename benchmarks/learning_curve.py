@@ -110,16 +110,16 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
             sel = sorted((r for r in rows if r["robot"] == robot and r["train_episodes"] == n), key=lambda r: r["step"])
             a.plot([r["samples_seen"] for r in sel], [100 * r["success"] / r["episodes"] for r in sel], "o-",
                    label=f"{robot}, {n} demos")
-        last: dict[int, dict[str, Any]] = {}
-        for r in rows:
-            if r["robot"] == robot and r["step"] >= last.get(r["train_episodes"], {"step": -1})["step"]:
-                last[r["train_episodes"]] = r
-        ns = sorted(last)
-        b.plot(ns, [100 * last[n]["success"] / last[n]["episodes"] for n in ns], "o-", label=robot)
+        mine = [r for r in rows if r["robot"] == robot]
+        # at the most training every demonstration count reached, so the points compare like with like
+        common = min(max(r["step"] for r in mine if r["train_episodes"] == n) for n in {r["train_episodes"] for r in mine})
+        at = {r["train_episodes"]: r for r in mine if r["step"] == common}
+        ns = sorted(at)
+        b.plot(ns, [100 * at[n]["success"] / at[n]["episodes"] for n in ns], "o-", label=f"{robot}, step {common}")
     a.set(xlabel="training samples seen", ylabel="closed-loop success (%)", ylim=(-5, 105),
           title="success vs training")
     b.set(xlabel="demonstrations", ylabel="closed-loop success (%)", ylim=(-5, 105),
-          title="success vs demonstrations (last snapshot)")
+          title="success vs demonstrations (at equal steps)")
     a.legend(fontsize=7)
     b.legend(fontsize=7)
     fig.tight_layout()
