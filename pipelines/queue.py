@@ -22,7 +22,7 @@ from typing import Any
 
 from dagster import DagsterInstance, DagsterRunStatus
 
-from pipelines.run import QUIET, Say, data_config
+from pipelines.run import QUIET, Say, data_config, with_stage_workers
 
 SCENE_TAG = "umi/scene"
 HEAVY_TAG = "umi/heavy"
@@ -68,9 +68,7 @@ def workers_per_run(instance: DagsterInstance) -> int:
 def queued_run_config(instance: DagsterInstance, root: Path | None) -> dict[str, Any]:
     """Run config of a queued scene run: the data root (None: ``$UMI_DATA`` where it runs), the stages' share
     of the cores (:func:`workers_per_run`), the in-process executor."""
-    cfg: dict[str, Any] = data_config(root)
-    cfg.setdefault("resources", {}).setdefault("umi", {}).setdefault("config", {})["workers"] = \
-        workers_per_run(instance)
+    cfg = with_stage_workers(data_config(root), workers_per_run(instance))
     # the run's steps one after another in the run's own process: a process per step would import the stack
     # (PyAV, pycolmap, gtsam, MuJoCo) again for each; a scene's stages form a chain anyway
     cfg["execution"] = {"config": {"in_process": {}}}

@@ -73,6 +73,13 @@ def data_config(root: Path | str | None) -> dict[str, Any]:
     return {"resources": {"umi": {"config": {"root": r}}, "parquet_io": {"config": {"root": r}}}}
 
 
+def with_stage_workers(run_config: dict[str, Any], workers: int) -> dict[str, Any]:
+    """``run_config`` with the ``umi`` resource's ``workers`` (the processes a stage may use) set to ``workers``."""
+    resources = run_config.get("resources", {})
+    umi = resources.get("umi", {}).get("config", {})
+    return {**run_config, "resources": {**resources, "umi": {"config": {**umi, "workers": workers}}}}
+
+
 Say = Callable[[str], None]
 #: run config that keeps Dagster's own console log quiet (its events still go to the instance's event log)
 QUIET: dict[str, Any] = {"loggers": {"console": {"config": {"log_level": "CRITICAL"}}}}
@@ -175,12 +182,9 @@ def _run_scene_job(scene: str, instance: DagsterInstance, run_config: dict[str, 
     from dagster._core.definitions.reconstruct import ReconstructableRepository
 
     job = ReconstructableRepository.for_module("pipelines.definitions", "defs").get_reconstructable_job(DASK_JOB)
-    cluster: dict[str, Any] = {"execution": {"config": {"scheduler": scheduler}}}
     # one process per stage on a worker: a Dask worker thread stands for one core of its machine
-    cluster["resources"] = {**run_config.get("resources", {})}
-    umi = cluster["resources"].setdefault("umi", {"config": {}})
-    cluster["resources"]["umi"] = {"config": {**umi.get("config", {}), "workers": 1}}
-    return execute_job(job, instance, run_config={**run_config, **cluster}, raise_on_error=False,
+    cfg = {**with_stage_workers(run_config, 1), "execution": {"config": {"scheduler": scheduler}}}
+    return execute_job(job, instance, run_config=cfg, raise_on_error=False,
                        tags={"dagster/partition": scene, REQUEST_TAG: run_id})
 
 
