@@ -28,5 +28,9 @@ class UmiData(ConfigurableResource):  # type: ignore[misc]
     def scene_dir(self, scene: str) -> Path:
         return self.path / "sessions" / scene
 
+    def proxy_dir(self, scene: str) -> Path:
+        """Where ingest writes the scene's working-resolution proxies (umi_ops.ingest.proxy)."""
+        return self.path / "artifacts" / "proxies" / scene
+
     def artifact_path(self, asset: str, scene: str, suffix: str = ".parquet") -> Path:
         return self.path / "artifacts" / asset / f"{scene}{suffix}"

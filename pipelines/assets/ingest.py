@@ -50,7 +50,8 @@ def video_timestamps(
         if done == total or done % step == 0:
             context.log.info(f"{scene}: {done}/{total} videos read")
 
-    result = ingest_scene(scene_dir, raw_videos, manifest=load_manifest(scene_dir), progress=progress)
+    result = ingest_scene(scene_dir, raw_videos, manifest=load_manifest(scene_dir), progress=progress,
+                          proxy_dir=umi.proxy_dir(scene))
     videos = result.videos
     roles = Counter(zip(videos.column("role").to_pylist(), videos.column("status").to_pylist(), strict=True))
     for row in videos.to_pylist():

@@ -139,8 +139,8 @@ def _plan(episodes: pa.Table, steps: pa.Table, videos: pa.Table, cfg: DatasetCon
         rows.append((a, b))
     fps = _fps(np.concatenate(dts) if dts else np.zeros(0, np.int64), cfg.fps)
 
-    table = {str(v): p for v, p in zip(videos.column("video_id").to_pylist(), videos.column("path").to_pylist(),
-                                       strict=True)}
+    # The file later stages decode: the working-resolution proxy when ingest wrote one (umi_ops.ingest.proxy).
+    table = {str(r["video_id"]): r.get("work_path") or r["path"] for r in videos.to_pylist()}
     video_paths: dict[str, Path] = {}
     video_names = names["video_id"]
     for vid in (video_names[k] for k in np.unique(cols["video_id"]).tolist()):
@@ -157,12 +157,14 @@ def _plan(episodes: pa.Table, steps: pa.Table, videos: pa.Table, cfg: DatasetCon
 
 
 def _source_size(videos: pa.Table, used: set[str]) -> tuple[int, int] | None:
-    """(width, height) shared by the ``used`` videos, from the videos table's ``width``/``height`` (the ingest's);
-    None when they differ or the table does not say."""
+    """(width, height) shared by the ``used`` videos' decoded files, from the videos table's ``work_width``/
+    ``work_height`` (the proxy's), else ``width``/``height`` (the ingest's); None when they differ or the table
+    does not say."""
     if not {"width", "height"} <= set(videos.column_names):
         return None
-    rows = [r for r in videos.select(["video_id", "width", "height"]).to_pylist() if str(r["video_id"]) in used]
-    sizes = {(int(r["width"]), int(r["height"])) for r in rows if r["width"] and r["height"]}
+    rows = [r for r in videos.to_pylist() if str(r["video_id"]) in used]
+    sizes = {(int(r.get("work_width") or r["width"]), int(r.get("work_height") or r["height"]))
+             for r in rows if r["width"] and r["height"]}
     return next(iter(sizes)) if len(sizes) == 1 else None
 
 

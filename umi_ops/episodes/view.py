@@ -69,8 +69,8 @@ def load_episode(root: Path, episode_id: str) -> EpisodeView:
     videos = {}
     if ids:
         in_list = ", ".join(_sql_str(i) for i in ids)
-        videos = {r["video_id"]: r["path"] for r in _rows(
-            root, f"SELECT video_id, path FROM videos WHERE scene = {_sql_str(ep['scene'])} AND video_id IN ({in_list})")}
+        videos = {r["video_id"]: r.get("work_path") or r["path"] for r in _rows(
+            root, f"SELECT * FROM videos WHERE scene = {_sql_str(ep['scene'])} AND video_id IN ({in_list})")}
     return EpisodeView(ep, steps, videos, _map_points(root, str(ep["scene"])), TagConfig().table_tag_size)
 
 

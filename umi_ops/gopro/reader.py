@@ -233,6 +233,7 @@ class GoProFile:
     timecode: str | None = None
     n_payloads: int = 0
     settings: dict[str, str] = field(default_factory=dict)  # SETTING_KEYS the file records (lens, stabilization)
+    readout_s: float | None = None  # rolling-shutter readout (SROT, "Sensor read out time"); None: not recorded
 
 
 # ------------------------------------------------------------------------------ axes
@@ -542,6 +543,21 @@ def _assemble(payloads: list[_Payload], t0_ns: int, model: str | None, warns: li
     return _Telemetry(imu.get("ACCL"), imu.get("GYRO"), streams, dvnm, span)
 
 
+def _readout_s(payloads: list[_Payload]) -> float | None:
+    """The sensor's readout time (s) from the first SROT sample (ms, HERO7 and later), None without one."""
+    for p in payloads:
+        for d in p.devices:
+            for k in d.walk():
+                if k.key == "SROT" and not k.nested:
+                    try:
+                        v = np.asarray(decode_numeric(k), dtype=np.float64).ravel()
+                    except (KLVError, ValueError):
+                        continue
+                    if len(v) and np.isfinite(v[0]) and 0 < v[0] < 1000:
+                        return float(v[0]) / 1e3
+    return None
+
+
 def _generic_device_name(name: str | None) -> bool:
     return not name or name.lower() in ("camera", "global settings", "video global settings")
 
@@ -685,6 +701,7 @@ def read_gopro(path: str | os.PathLike[str]) -> GoProFile:
         timecode=tc_label,
         n_payloads=len(payloads),
         settings=settings,
+        readout_s=_readout_s(payloads),
     )
 
 

@@ -129,7 +129,8 @@ class _Sensor:
 class _Telemetry:
     """Builds one GPMF payload per payload period as the video advances."""
 
-    def __init__(self, fps: Fraction, model: str, accl: ImuSeries, gyro: ImuSeries) -> None:
+    def __init__(self, fps: Fraction, model: str, accl: ImuSeries, gyro: ImuSeries, readout_s: float = 0.0) -> None:
+        self.readout_s = float(readout_s)
         self.period_ms = 1001 if fps.denominator == 1001 else 1000
         self.fps = fps
         self.model = model
@@ -181,6 +182,10 @@ class _Telemetry:
             f1 = -(-end * self.fps.numerator // (_NS * self.fps.denominator))
             if n_frames_known is not None:
                 f1 = min(f1, n_frames_known)
+        if f1 > f0 and self.readout_s > 0:  # a rolling shutter's readout, as HERO7 and later cameras write it
+            streams.append(_strm(self._stmp(self.frame_time_ns(f0)), self.frames_total + f1 - f0,
+                                 "Sensor read out time", [], "SROT", "f",
+                                 np.full(f1 - f0, self.readout_s * 1e3, dtype=np.float32)))
         if f1 > f0:
             self.frames_total += f1 - f0
             shut = np.full(f1 - f0, float(1 / (2 * self.fps)), dtype=np.float32)
@@ -366,6 +371,8 @@ def write_gopro_mp4(
     model: str = "HERO9 Black",
     start_time_ns: int,
     crf: int = 23,
+    bitrate: int | None = None,
+    readout_s: float = 0.0,
     preset: str = "veryfast",
     telemetry: bool = True,
     on_frame: Callable[[int], None] | None = None,
@@ -382,7 +389,7 @@ def write_gopro_mp4(
     start_time_ns = _checked_args(fps, width, height, start_time_ns, telemetry, serial, accl, gyro)
     tmp = out_path.with_name(f".{out_path.name}.partial")
     try:
-        tel = _Telemetry(fps, model, accl, gyro) if telemetry else None
+        tel = _Telemetry(fps, model, accl, gyro, readout_s) if telemetry else None
         container = av.open(
             str(tmp), mode="w", format="mp4", options={"write_tmcd": "1" if telemetry else "0"}
         )
@@ -390,7 +397,11 @@ def write_gopro_mp4(
             container.metadata["creation_time"] = _creation_time(start_time_ns)
             vs = container.add_stream("libx264", rate=fps)
             vs.width, vs.height, vs.pix_fmt = width, height, "yuv420p"
-            vs.options = {"crf": str(crf), "preset": preset}
+            if bitrate is None:
+                vs.options = {"crf": str(crf), "preset": preset}
+            else:  # a camera's constant bitrate: the encoder's rate control, with a camera-like buffer
+                vs.bit_rate = int(bitrate)
+                vs.options = {"preset": preset, "maxrate": str(int(bitrate)), "bufsize": str(int(bitrate))}
             ds = None
             if tel is not None:
                 vs.metadata["handler_name"] = "GoPro AVC"

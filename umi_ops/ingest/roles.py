@@ -80,7 +80,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -92,6 +92,7 @@ import numpy.typing as npt
 import yaml
 
 from umi_ops.config import TagConfig
+from umi_ops.ingest.proxy import ProxyWriter
 
 __all__ = [
     "DEFAULT_TAGS",
@@ -327,6 +328,15 @@ def finger_cycles(distance_px: npt.NDArray[np.float64]) -> int:
     return transitions // 2
 
 
+def _decoded(paths: Sequence[str | Path]) -> Iterator[av.VideoFrame]:
+    """Every frame of ``paths`` (one recording's chapter files), in order, one at a time."""
+    for path in paths:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            yield from container.decode(stream)
+
+
 def sample_step(fps: float, n_frames: int) -> int:
     """Keep every k-th frame: about SAMPLES_PER_S per second, at least MIN_SAMPLES per video."""
     by_rate = max(1, round(fps / SAMPLES_PER_S)) if fps > 0 else 1
@@ -335,7 +345,7 @@ def sample_step(fps: float, n_frames: int) -> int:
 
 
 def content_features(
-    path: str | Path,
+    path: str | Path | Sequence[str | Path],
     *,
     fps: float,
     n_frames: int,
@@ -343,11 +353,15 @@ def content_features(
     duration_s: float,
     tags: TagConfig = DEFAULT_TAGS,
     sampler: TagSampler | None = None,
+    proxy: ProxyWriter | None = None,
 ) -> ContentFeatures:
     """Decode ``path`` frame by frame and measure the tag features of every k-th frame.
 
-    Only the current frame is alive at any time, so memory does not grow with the video's
-    length. ``gyro_xyz`` (N, 3) rad/s (any frame). Raises ``av.error.FFmpegError`` (or
+    ``path`` may list the chapter files of one recording, decoded in order as one video. With a
+    ``proxy`` (:class:`~umi_ops.ingest.proxy.ProxyWriter`, open) every frame also goes into the
+    working-resolution proxy, and the features are measured on the working-resolution frames (what
+    later stages see). Only the current frame is alive at any time, so memory does not grow with
+    the video's length. ``gyro_xyz`` (N, 3) rad/s (any frame). Raises ``av.error.FFmpegError`` (or
     ``ValueError``) when the video data cannot be decoded."""
     sampler = sampler or TagSampler(tags)
     n_pairs = len(tags.finger_tag_ids)
@@ -358,25 +372,24 @@ def content_features(
     distances: list[list[float]] = [[] for _ in range(n_pairs)]
     n_decoded = 0
     other_frames: Counter[int] = Counter()
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        for i, frame in enumerate(container.decode(stream)):
-            n_decoded += 1
-            if i % step:
-                continue
-            gray = np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
-            seen, others = sampler.detect_all(gray)
-            other_frames.update(others)
-            del gray
-            n_sampled += 1
-            table_frames += tags.table_tag_id in seen
-            for k, (a, b) in enumerate(tags.finger_tag_ids):
-                if a in seen or b in seen:
-                    pair_frames[k] += 1
-                if a in seen and b in seen:
-                    (xa, ya), (xb, yb) = seen[a], seen[b]
-                    distances[k].append(math.hypot(xa - xb, ya - yb))
+    paths = [path] if isinstance(path, (str, Path)) else list(path)
+    for i, frame in enumerate(_decoded(paths)):
+        n_decoded += 1
+        small = proxy.add(frame) if proxy is not None else None
+        if i % step:
+            continue
+        gray = small if small is not None else np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
+        seen, others = sampler.detect_all(gray)
+        other_frames.update(others)
+        del gray
+        n_sampled += 1
+        table_frames += tags.table_tag_id in seen
+        for k, (a, b) in enumerate(tags.finger_tag_ids):
+            if a in seen or b in seen:
+                pair_frames[k] += 1
+            if a in seen and b in seen:
+                (xa, ya), (xb, yb) = seen[a], seen[b]
+                distances[k].append(math.hypot(xa - xb, ya - yb))
     own = dominant_pair(pair_frames, n_sampled)
     return ContentFeatures(
         n_sampled=n_sampled,

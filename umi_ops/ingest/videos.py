@@ -37,11 +37,13 @@ so memory does not grow with the length of a video. The same input gives identic
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import re
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -49,10 +51,12 @@ import av
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from umi_ops.config import TagConfig
 from umi_ops.gopro.mp4 import Mp4Error, read_movie
 from umi_ops.gopro.reader import IMU_SCHEMA, GoProError, GoProFile, imu_table, read_gopro
+from umi_ops.ingest.proxy import WORK_WIDTH, ProxyWriter, needs_proxy, work_size
 from umi_ops.ingest.roles import (
     DEFAULT_TAGS,
     ContentFeatures,
@@ -76,11 +80,13 @@ __all__ = [
 ]
 
 NS_PER_S = 1_000_000_000
-STATUSES = ("ok", "error", "duplicate", "rejected")
+STATUSES = ("ok", "error", "duplicate", "rejected", "chapter")
 #: A start further than this from the scene's median start is a camera clock that was not set.
 MAX_START_OFFSET_NS = 86_400 * NS_PER_S
 #: Recordings of one serial may touch (chapters), but not overlap by more than this.
 SERIAL_OVERLAP_TOLERANCE_NS = NS_PER_S
+#: A chapter file starts this close to its previous chapter's end, or it is not the same recording.
+CHAPTER_GAP_TOLERANCE_NS = NS_PER_S
 
 #: The ``videos`` table (docs/DESIGN.md section 5), one row per raw video file.
 VIDEOS_SCHEMA = pa.schema(
@@ -117,6 +123,11 @@ VIDEOS_SCHEMA = pa.schema(
         pa.field("table_tag_fraction", pa.float64()),  # of the sampled frames
         pa.field("finger_cycles", pa.int32()),  # open/close cycles of the finger tags
         pa.field("gyro_mean_rad_s", pa.float64()),  # mean |ω|
+        pa.field("chapters", pa.string()),  # the recording's chapter files in order, ","-joined; null: one file
+        pa.field("work_path", pa.string()),  # what later stages decode: a working-resolution proxy, or ``path``
+        pa.field("work_width", pa.int32()),
+        pa.field("work_height", pa.int32()),
+        pa.field("readout_ms", pa.float64()),  # rolling-shutter readout (telemetry SROT); null: not recorded
     ]
 )
 
@@ -148,6 +159,8 @@ class _Video:
     imu: pa.Table | None = None
     gopro: GoProFile | None = None
     features: ContentFeatures | None = None
+    paths: list[Path] | None = None  # the chapter files of a recording split in several, in order
+    ticks: tuple[npt.NDArray[np.int64], int, int] | None = None  # video sample times, end, timescale (stts)
 
     @property
     def ok(self) -> bool:
@@ -207,6 +220,7 @@ def _read_facts(v: _Video, path: Path) -> None:
     start = int(gf.start_t_ns)
     v.frame_t_ns = start + ticks * NS_PER_S // track.timescale
     end_ticks = int(ticks[-1] + track.samples.durations[-1])
+    v.ticks = (ticks, end_ticks, int(track.timescale))
     end = start + end_ticks * NS_PER_S // track.timescale
     v.imu = imu_table(gf, row["video_id"])
     row.update(
@@ -215,7 +229,130 @@ def _read_facts(v: _Video, path: Path) -> None:
         duration_s=(end - start) / NS_PER_S,
         n_imu=v.imu.num_rows,
         imu_rate_hz=gf.gyro.rate_hz if gf.gyro is not None else None,
+        readout_ms=gf.readout_s * 1e3 if gf.readout_s is not None else None,
     )
+
+
+#: GoPro chapter file names: ``GH``/``GX`` (H.264/HEVC) + chapter (01..) + recording number, and the
+#: HERO5-era ``GOPRnnnn`` (chapter 1) and ``GPccnnnn`` (chapter cc + 1).
+_CHAPTER = re.compile(r"^(?:(G[HX])(\d{2})(\d{4})|GOPR(\d{4})|GP(\d{2})(\d{4}))\.MP4$", re.IGNORECASE)
+
+
+def chapter_of(file_name: str) -> tuple[str, str, int] | None:
+    """``(family, recording number, chapter)`` of a GoPro chapter file name (chapter 1 first), else None."""
+    m = _CHAPTER.match(file_name)
+    if m is None:
+        return None
+    if m.group(1):
+        return m.group(1).upper(), m.group(3), int(m.group(2))
+    if m.group(4):
+        return "GOPR", m.group(4), 1
+    return "GOPR", m.group(6), int(m.group(5)) + 1
+
+
+def chapter_name(family: str, number: str, chapter: int) -> str:
+    """The file name a camera gives ``chapter`` of recording ``number`` (inverse of :func:`chapter_of`)."""
+    if family == "GOPR":
+        return f"GOPR{number}.MP4" if chapter == 1 else f"GP{chapter - 1:02d}{number}.MP4"
+    return f"{family}{chapter:02d}{number}.MP4"
+
+
+def _join_chapters(videos: list[_Video]) -> None:
+    """Read each recording split into chapter files as one video (its first chapter's row).
+
+    The later chapters' rows get status ``chapter`` (``error`` names the recording they belong to). A
+    chapter missing before the last one found, or one that cannot be read, fails every chapter of the
+    recording with an error naming it. Chapters of one recording share the camera serial."""
+    groups: dict[tuple[str, str, str | None], list[tuple[int, _Video]]] = {}
+    broken: dict[tuple[str, str], list[tuple[int, _Video]]] = {}
+    for v in videos:
+        c = chapter_of(str(v.row["file_name"]))
+        if c is None or v.row["status"] == "duplicate":
+            continue
+        fam, num, k = c
+        if v.ok:
+            groups.setdefault((fam, num, v.row["camera_serial"]), []).append((k, v))
+        else:
+            broken.setdefault((fam, num), []).append((k, v))
+    for (fam, num, _serial), members in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], str(kv[0][2]))):
+        bad = broken.get((fam, num), [])
+        if len(members) == 1 and members[0][0] == 1 and not bad:
+            continue
+        members.sort(key=lambda kv: kv[0])
+        have = {k for k, _ in members}
+        names = [str(v.row["file_name"]) for _, v in members]
+        last = max(have | {k for k, _ in bad})
+        missing = [k for k in range(1, last + 1) if k not in have]
+        if missing:
+            unreadable = {k: v for k, v in bad if k in missing}
+            what = "; ".join(
+                f"chapter {chapter_name(fam, num, k)} " + (f"cannot be read ({unreadable[k].row['error']})"
+                                                           if k in unreadable else "is missing")
+                for k in missing)
+            for _, v in members:
+                v.fail(f"{v.row['path']}: recording {fam}..{num} is split into chapters and {what} (the folder "
+                       f"has {', '.join(names)}): copy every chapter of the recording into raw_videos/")
+            continue
+        first = members[0][1]
+        _merge(first, [v for _, v in members])
+
+
+def _merge(first: _Video, chapters: list[_Video]) -> None:
+    """Make ``first`` the whole recording of ``chapters`` (in order); the others become ``chapter`` rows."""
+    row = first.row
+    keys = ("fps_num", "fps_den", "width", "height")
+    for v in chapters[1:]:
+        if any(v.row[k] != row[k] for k in keys):
+            got = ", ".join(f"{k} {v.row[k]} vs {row[k]}" for k in keys if v.row[k] != row[k])
+            for c in chapters:
+                c.fail(f"{c.row['path']}: the chapters of {row['file_name']} were recorded in different modes "
+                       f"({v.row['file_name']}: {got})")
+            return
+    # A chapter continues where the one before it ended: its own start time (a timecode) is exact to a frame
+    # only, so its frames and IMU samples are moved onto the end of the previous chapter.
+    names = [str(c.row["file_name"]) for c in chapters]
+    times: list[npt.NDArray[np.int64]] = []
+    imus: list[pa.Table] = []
+    start = int(row["start_t_ns"])
+    assert first.ticks is not None
+    scale = first.ticks[2]
+    off = 0  # ticks of the chapters before this one (one time base: no rounding builds up)
+    for c in chapters:
+        assert c.frame_t_ns is not None and c.imu is not None and c.ticks is not None
+        ticks, n_ticks, ts = c.ticks
+        if ts != scale:
+            for x in chapters:
+                x.fail(f"{x.row['path']}: the chapters of {row['file_name']} have different video time scales "
+                       f"({c.row['file_name']}: {ts} vs {scale})")
+            return
+        begin = start + off * NS_PER_S // scale
+        shift = begin - int(c.row["start_t_ns"])
+        if abs(shift) > CHAPTER_GAP_TOLERANCE_NS:
+            for x in chapters:
+                x.fail(f"{x.row['path']}: chapter {c.row['file_name']} of {row['file_name']} starts "
+                       f"{-shift / NS_PER_S:+.3f} s after the previous chapter's end: not one recording")
+            return
+        times.append(start + (ticks + off) * NS_PER_S // scale)
+        t = pc.add(c.imu.column("t_ns"), pa.scalar(shift, pa.int64()))
+        imus.append(c.imu.set_column(c.imu.schema.get_field_index("t_ns"), "t_ns", t))
+        off += n_ticks
+    end = start + off * NS_PER_S // scale
+    t_all = np.concatenate(times)
+    imu = pa.concat_tables(imus)
+    imu = imu.set_column(0, "video_id", pa.array([row["video_id"]] * imu.num_rows, pa.string()))
+    row.update(
+        n_frames=len(t_all),
+        end_t_ns=end,
+        duration_s=(end - int(row["start_t_ns"])) / NS_PER_S,
+        n_imu=imu.num_rows,
+        size_bytes=sum(int(c.row["size_bytes"] or 0) for c in chapters),
+        chapters=",".join(names),
+    )
+    first.frame_t_ns, first.imu = t_all, imu
+    first.paths = [Path(c.row["path"]) for c in chapters]
+    for k, c in enumerate(chapters[1:], start=2):
+        c.fail(f"{c.row['path']}: chapter {k} of the recording {row['file_name']}, read as part of it",
+               status="chapter")
 
 
 def _check_start_times(videos: list[_Video]) -> None:
@@ -273,22 +410,37 @@ def _check_serial_overlaps(videos: list[_Video]) -> None:
                 )
 
 
-def _decode_features(v: _Video, path: Path, sampler: TagSampler, tags: TagConfig) -> None:
+def _decode_features(v: _Video, path: Path, sampler: TagSampler, tags: TagConfig, proxy_dir: Path | None,
+                     work_width: int) -> None:
+    """Decode the recording once: its tag features, and its proxy when it needs one (:mod:`umi_ops.ingest.proxy`)."""
     gf = v.gopro
     assert gf is not None
+    row = v.row
+    paths = v.paths or [path]
+    w, h = int(row["width"]), int(row["height"])
+    proxy = None
+    if proxy_dir is not None and needs_proxy(w, h, len(paths), work_width):
+        proxy = ProxyWriter(Path(proxy_dir) / f"{Path(str(row['file_name'])).stem}.mp4", *work_size(w, h, work_width),
+                            Fraction(int(row["fps_num"]), int(row["fps_den"])))
     try:
-        v.features = content_features(
-            path,
-            fps=float(v.row["fps"] or 0.0),
-            n_frames=int(v.row["n_frames"]),
-            gyro_xyz=gf.gyro.xyz if gf.gyro is not None else None,
-            duration_s=float(v.row["duration_s"]),
-            tags=tags,
-            sampler=sampler,
-        )
+        with proxy if proxy is not None else contextlib.nullcontext():
+            v.features = content_features(
+                paths,
+                fps=float(row["fps"] or 0.0),
+                n_frames=int(row["n_frames"]),
+                gyro_xyz=gf.gyro.xyz if gf.gyro is not None else None,
+                duration_s=float(row["duration_s"]),
+                tags=tags,
+                sampler=sampler,
+                proxy=proxy,
+            )
     except (av.error.FFmpegError, ValueError, IndexError) as e:
         v.fail(f"{path}: video data cannot be decoded ({type(e).__name__}: {e})")
         return
+    if proxy is not None:
+        row.update(work_path=str(proxy.path), work_width=proxy.width, work_height=proxy.height)
+    else:
+        row.update(work_path=row["path"], work_width=w, work_height=h)
     f = v.features
     if f.n_decoded == 0:
         v.fail(f"{path}: no video frame could be decoded")
@@ -328,6 +480,8 @@ def ingest_scene(
     tags: TagConfig = DEFAULT_TAGS,
     manifest: Mapping[str, Any] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    proxy_dir: Path | None = None,
+    work_width: int = WORK_WIDTH,
 ) -> IngestResult:
     """The ``videos``, ``frames`` and ``imu`` tables of one scene (see the module docstring).
 
@@ -335,8 +489,10 @@ def ingest_scene(
     manifest dict (:func:`~umi_ops.ingest.roles.load_manifest` format); None reads
     ``scene_dir/manifest.yaml`` when it exists (an invalid one raises
     :class:`~umi_ops.ingest.roles.ManifestError`: roles must not silently ignore it).
-    ``progress(done, total)`` is called as each file is finished. Never raises for a bad
-    video: every registry row gets exactly one ``videos`` row."""
+    ``progress(done, total)`` is called as each file is finished. ``proxy_dir``: where the
+    working-resolution proxies go (:mod:`umi_ops.ingest.proxy`; None: no proxies, every stage
+    decodes the recordings themselves, and a recording in chapters is an error). Never raises for
+    a bad video: every registry row gets exactly one ``videos`` row."""
     scene_dir = Path(scene_dir)
     scene = scene_dir.name
     if manifest is None:
@@ -353,6 +509,7 @@ def ingest_scene(
             progress(done, total)
 
     videos: list[_Video] = []
+    ticked: set[int] = set()
     original_of = _originals(rows)
     for r in rows:
         name = str(r["file_name"])
@@ -379,15 +536,25 @@ def ingest_scene(
             except (OSError, ValueError, IndexError, KeyError) as e:  # damaged files the reader did not foresee
                 v.fail(f"{path}: unreadable ({type(e).__name__}: {e})")
         if not v.ok:
+            ticked.add(id(v))
             tick()
 
+    _join_chapters(videos)
+    if proxy_dir is None:
+        for v in videos:
+            if v.ok and v.paths:
+                v.fail(f"{v.row['path']}: a recording in chapters ({v.row['chapters']}) is read through a proxy, "
+                       "and this ingest writes none (no proxy_dir)")
+    for v in videos:
+        if not v.ok and id(v) not in ticked:
+            tick()
     _check_start_times(videos)
     _check_serial_overlaps(videos)
 
     sampler = TagSampler(tags)
     for v in videos:
         if v.ok:
-            _decode_features(v, Path(v.row["path"]), sampler, tags)
+            _decode_features(v, Path(v.row["path"]), sampler, tags, proxy_dir, work_width)
             tick()
         v.gopro = None
 

@@ -20,6 +20,7 @@ import pyarrow.compute as pc
 
 from umi_ops.camera.fisheye import UMI_HERO9_2_7K, FisheyeIntrinsics
 from umi_ops.config import TagConfig
+from umi_ops.ingest.proxy import work_source
 from umi_ops.ingest.roles import CALIB_MIN_CYCLES, calibration_near_misses
 from umi_ops.markers.detect import TAG_DETECTIONS_SCHEMA, detect_video
 from umi_ops.markers.width import (
@@ -74,9 +75,10 @@ def detect_scene(
     rows = [r for r in videos.to_pylist() if r["status"] in USABLE and r["n_frames"]]
     jobs = []
     for r in rows:
-        intr, _ = scene_intrinsics(scene_dir, int(r["width"]), int(r["height"]), intrinsics)
+        path, w, h = work_source(r)
+        intr, _ = scene_intrinsics(scene_dir, w, h, intrinsics)
         stride = MAPPING_STRIDE if r["role"] == "mapping" else 1
-        jobs.append((str(r["path"]), str(r["video_id"]), intr, tags, stride))
+        jobs.append((str(path), str(r["video_id"]), intr, tags, stride))
     tables: list[pa.Table] = []
     if workers <= 1 or len(jobs) <= 1:
         for k, j in enumerate(jobs):
@@ -191,7 +193,7 @@ def scene_marker_picture(
     for role in ("mapping", "gripper_calibration", "demo"):
         r = by_role.get(role)
         if r is not None:
-            samples += sample_frames(Path(str(r["path"])), _video_rows(detections, str(r["video_id"])), n=1,
+            samples += sample_frames(work_source(r)[0], _video_rows(detections, str(r["video_id"])), n=1,
                                      label=f"{r['file_name']} ({role})")
     demo_ids = sorted(set(widths.column("video_id").to_pylist()))
     return scene_picture(out_path, samples, [_video_rows(widths, v) for v in demo_ids], title=title)

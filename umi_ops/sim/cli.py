@@ -38,9 +38,12 @@ def main(
     demos: int = typer.Option(8, help="Number of demonstrations."),
     seed: int = typer.Option(0, help="Seed: the same seed gives the same session."),
     grippers: int = typer.Option(1, help="1, or 2 for a bimanual session (box_lift)."),
-    width: int = typer.Option(640, help="Video width (4:3)."),
-    height: int = typer.Option(480, help="Video height."),
-    fps: str = typer.Option("30000/1001", help="Frame rate, e.g. 30000/1001 or 60000/1001."),
+    camera: str = typer.Option(
+        "default", help="Virtual camera: default (640x480 @ 29.97, global shutter) or hero9 (2704x2028 @ 59.94, "
+                        "60 Mbit/s, rolling shutter: a UMI user's GoPro)."),
+    width: int | None = typer.Option(None, help="Video width (4:3; default: the camera's)."),
+    height: int | None = typer.Option(None, help="Video height (default: the camera's)."),
+    fps: str | None = typer.Option(None, help="Frame rate, e.g. 30000/1001 or 60000/1001 (default: the camera's)."),
     mirrors: bool = typer.Option(True, "--mirrors/--no-mirrors", help="Render the side mirrors."),
     workers: int = typer.Option(2, help="Parallel render processes."),
     overwrite: bool = typer.Option(False, help="Replace an existing scene folder."),
@@ -56,13 +59,16 @@ def main(
     """Render mapping, gripper calibration and demonstration videos of one virtual scene."""
     from tqdm import tqdm
 
-    from umi_ops.sim.session import SynthConfig, SynthError, synthesize
+    from umi_ops.sim.session import SynthConfig, SynthError, camera_settings, synthesize
 
     try:
         only = None if unusable_demos is None else _indices(unusable_demos, "--unusable-demos")
+        cam = camera_settings(camera)
+        cam.update({k: v for k, v in (("width", width), ("height", height)) if v is not None})
+        if fps is not None:
+            cam["fps"] = Fraction(fps)
         cfg = SynthConfig(
-            task=task, scene=scene, demos=demos, seed=seed, grippers=grippers, width=width, height=height,
-            fps=Fraction(fps), mirrors=mirrors, workers=workers, overwrite=overwrite,
+            task=task, scene=scene, demos=demos, seed=seed, grippers=grippers, **cam, mirrors=mirrors, workers=workers, overwrite=overwrite,
             data_root=resolve_root(data_root), unusable_s=unusable_s, unusable_kind=unusable_kind,
             unusable_demos=only, reach_out_demos=_indices(reach_out_demos, "--reach-out-demos"),
         )

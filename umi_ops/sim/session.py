@@ -47,6 +47,7 @@ from umi_ops.sim.motion import (
     keyframe_motion,
     spline_motion,
 )
+from umi_ops.sim.shutter import HERO9_READOUT_S
 from umi_ops.sim.tasks import DemoPlan, get_task
 from umi_ops.sim.tasks.base import Task
 
@@ -55,6 +56,24 @@ _ROLE_CODE = {"mapping": 1, "gripper_calibration": 2, "demo": 3}
 # Where a reach-out demo goes (world, m): above the far edge of the table, over 1.2 m from a robot
 # standing at the demonstrator's side.
 REACH_OUT_TARGET = np.array([0.0, 0.75, 0.40])
+
+
+#: ``umi synth --camera``: the settings each virtual camera records with. ``default`` is the small, fast
+#: camera every test and ``make demo`` use; ``hero9`` is a UMI user's GoPro HERO9 + Max Lens Mod at its
+#: recording mode (2.7K 4:3, 59.94 fps, ~60 Mbit/s H.264, rolling shutter), rendered at half resolution
+#: and warped per row (:mod:`umi_ops.sim.shutter`).
+CAMERAS: dict[str, dict[str, Any]] = {
+    "default": {"width": 640, "height": 480, "fps": Fraction(30000, 1001)},
+    "hero9": {"width": 2704, "height": 2028, "fps": Fraction(60000, 1001), "bitrate": 60_000_000,
+              "readout_s": HERO9_READOUT_S, "render_scale": 0.5},
+}
+
+
+def camera_settings(name: str) -> dict[str, Any]:
+    """The :data:`CAMERAS` entry ``name`` (a copy); :class:`SynthError` naming the choices otherwise."""
+    if name not in CAMERAS:
+        raise SynthError(f"--camera must be one of {', '.join(CAMERAS)}, got {name!r}")
+    return dict(CAMERAS[name])
 
 
 class SynthError(RuntimeError):
@@ -77,6 +96,15 @@ class SynthConfig:
     mapping_s: float = 20.0
     calibration_cycles: int = 6
     crf: int = 18
+    # Video bitrate in bit/s (None: constant quality ``crf``); the hero9 camera writes GoPro's ~60 Mbit/s.
+    bitrate: int | None = None
+    # Rolling shutter: seconds the sensor takes to read its rows top to bottom (0: a global shutter).
+    readout_s: float = 0.0
+    # Render at this fraction of the output resolution, then warp (rolling shutter) and resize up.
+    render_scale: float = 1.0
+    # Split recordings longer than this (s) into chapter files GH01nnnn, GH02nnnn, ... as a GoPro does at
+    # 4 GB (0: never).
+    chapter_s: float = 0.0
     exposure_s: float = 1 / 120  # shutter time; fast motion is blurred over it (0: no motion blur)
     workers: int = 2
     overwrite: bool = False
@@ -105,6 +133,14 @@ class SynthConfig:
             raise SynthError(f"fov_deg must be in [60, 200], got {self.fov_deg}")
         if not self.scene or "/" in self.scene or self.scene.startswith("."):
             raise SynthError(f"scene name must be a plain folder name, got {self.scene!r}")
+        if not 0 <= self.readout_s < 1 / float(self.fps):
+            raise SynthError(f"readout_s must be in [0, 1/fps), got {self.readout_s}")
+        if not (self.chapter_s == 0 or self.chapter_s * float(self.fps) >= 2):
+            raise SynthError(f"chapter_s must be 0 (no chapters) or at least 2 frames long, got {self.chapter_s}")
+        if not 0.05 <= self.render_scale <= 1.0:
+            raise SynthError(f"render_scale must be in [0.05, 1], got {self.render_scale}")
+        if self.bitrate is not None and self.bitrate < 100_000:
+            raise SynthError(f"bitrate must be >= 100 kbit/s, got {self.bitrate}")
         if not 0 <= self.exposure_s < 1 / float(self.fps):
             raise SynthError(f"exposure_s must be in [0, 1/fps), got {self.exposure_s}")
         if self.calibration_cycles < 5 and self.calibration_cycles != 0:
@@ -152,9 +188,23 @@ class SynthConfig:
         return replace(UMI_HERO9_2_7K.scaled(self.width, self.height), fps=float(self.fps))
 
     @property
+    def render_intrinsics(self) -> FisheyeIntrinsics:
+        """The lens at the resolution frames are rendered at (``render_scale`` of the output, 4:3 kept)."""
+        if self.render_scale >= 1.0:
+            return self.intrinsics
+        h = max(3, round(self.height * self.render_scale / 3) * 3)
+        return self.intrinsics.scaled(h * 4 // 3, h)
+
+    @property
+    def warped(self) -> bool:
+        """Frames go through :class:`~umi_ops.sim.shutter.RollingShutter` (a rolling shutter, or a resize up)."""
+        return self.readout_s > 0 or self.render_intrinsics.width != self.width
+
+    @property
     def face_size(self) -> int:
-        """Cube-face render size: about one face pixel per fisheye pixel at the image centre."""
-        return int(np.ceil(2.1 * self.intrinsics.fx / 8) * 8)
+        """Cube-face render size: about one face pixel per fisheye pixel (at the render resolution) at the
+        image centre."""
+        return int(np.ceil(2.1 * self.render_intrinsics.fx / 8) * 8)
 
 
 @dataclass(frozen=True)
@@ -344,12 +394,13 @@ def _world_and_renderer(cfg: SynthConfig, camera: int) -> tuple[Any, Any]:
     from umi_ops.sim.render import FisheyeRenderer
     from umi_ops.sim.world import VirtualWorld
 
-    key = (cfg.task, cfg.grippers, cfg.seed, cfg.width, cfg.height, cfg.mirrors, cfg.fov_deg, cfg.tags, camera)
+    key = (cfg.task, cfg.grippers, cfg.seed, cfg.width, cfg.height, cfg.render_scale, cfg.mirrors, cfg.fov_deg,
+           cfg.tags, camera)
     if key not in _WORLD_CACHE:
         hw = hardware(cfg)
         gm = GripperModel(geometry=hw.gripper, mirrors_enabled=cfg.mirrors)
         world = VirtualWorld(get_task(cfg.task), cfg.grippers, hw.tags, gm, cfg.seed, cfg.face_size)
-        renderer = FisheyeRenderer(world.model, camera, cfg.intrinsics, gm, cfg.face_size, np.radians(cfg.fov_deg / 2))
+        renderer = FisheyeRenderer(world.model, camera, cfg.render_intrinsics, gm, cfg.face_size, np.radians(cfg.fov_deg / 2))
         atexit.register(renderer.close)  # free the GL context before the interpreter tears down
         _WORLD_CACHE[key] = (world, renderer)
     return _WORLD_CACHE[key]
@@ -396,7 +447,6 @@ def ground_truth_table(states: list[Any], camera: int, start_time_ns: int, t0: f
 
 def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any = None) -> dict[str, Any]:
     """Render one recording into ``scene_dir``: the MP4, its ground truth and its true IMU."""
-    from umi_ops.gopro.writer import ImuSeries, write_gopro_mp4
     from umi_ops.sim.world import rollout
 
     task = get_task(cfg.task)
@@ -422,12 +472,24 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
         if n_sub <= 1:
             return renderer.render(world.data)  # type: ignore[no-any-return]
         # Motion blur: average renders spread over the exposure, centred on the frame time.
-        acc = np.zeros((cfg.height, cfg.width, 3), np.float32)
+        ri = cfg.render_intrinsics
+        acc = np.zeros((ri.height, ri.width, 3), np.float32)
         for dt in (np.arange(n_sub) + 0.5) / n_sub * cfg.exposure_s - cfg.exposure_s / 2:
             st.repose(st.t + float(dt))
             acc += renderer.render(world.data)
         st.repose(st.t)
         return (acc / n_sub + 0.5).astype(np.uint8)
+
+    shutter = None
+    if cfg.warped:
+        from umi_ops.sim.motion import DENSE_RATE_HZ
+        from umi_ops.sim.shutter import RollingShutter, interpolate_poses
+
+        shutter = RollingShutter(cfg.intrinsics, cfg.render_intrinsics, cfg.readout_s, world.model,
+                                 lens=renderer.maps.source >= 0)
+
+        def pose_at(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return interpolate_poses(traj.t, p_cam, R_cam, DENSE_RATE_HZ, q)
 
     def frames() -> Iterator[np.ndarray]:
         from umi_ops.sim.unusable import image_motion_dir
@@ -440,15 +502,11 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
                 i0, i1 = traj.index(st.t - 0.5 / fps), traj.index(st.t + 0.5 / fps)
                 motion = image_motion_dir(R_cam[i0], R_cam[i1], p_cam[i0], p_cam[i1])
                 img = obscurer.apply(img, renderer.render_geom_ids(world.data), motion)
+            if shutter is not None:
+                img = shutter.warp(img, world.data, pose_at, st.t)
             yield img
 
-    out = scene_dir / "raw_videos" / job.file_name
-    write_gopro_mp4(
-        out, frames(), fps=cfg.fps, width=cfg.width, height=cfg.height,
-        accl=ImuSeries(t_ns=t_ns, xyz=imu.accel_meas), gyro=ImuSeries(t_ns=t_ns, xyz=imu.gyro_meas),
-        serial=job.serial, model=cfg.camera_model, start_time_ns=job.start_time_ns, crf=cfg.crf,
-        on_frame=progress,
-    )
+    chapters = _write_chapters(cfg, job, scene_dir, frames(), t_ns, imu.accel_meas, imu.gyro_meas, progress)
     stem = Path(job.file_name).stem
     flags = None
     if cfg.unusable_s > 0:  # the column (and the manifest entry) exist only when the option is on
@@ -476,7 +534,41 @@ def render_video(cfg: SynthConfig, job: VideoJob, scene_dir: Path, progress: Any
     }
     if cfg.unusable_s > 0:
         result["unusable"] = list(span) if span is not None else None  # [start_frame, end_frame)
+    if len(chapters) > 1:
+        result["chapters"] = chapters
     return result
+
+
+def _write_chapters(cfg: SynthConfig, job: VideoJob, scene_dir: Path, frames: Iterator[np.ndarray],
+                    t_ns: np.ndarray, accel: np.ndarray, gyro: np.ndarray, progress: Any) -> list[str]:
+    """Write the recording as one MP4, or as chapter files of ``cfg.chapter_s`` each (GoPro's names, each
+    with its own start time on a timecode frame and the IMU samples of its span); the file names."""
+    from itertools import islice
+
+    from umi_ops.gopro.writer import ImuSeries, write_gopro_mp4
+    from umi_ops.ingest.videos import chapter_name, chapter_of
+
+    fps = cfg.fps
+    per = int(cfg.chapter_s * float(fps)) if cfg.chapter_s > 0 else job.n_frames
+    starts = list(range(0, job.n_frames, max(per, 1)))
+    c = chapter_of(job.file_name)
+    names = [job.file_name] if len(starts) == 1 or c is None else [chapter_name(c[0], c[1], k + 1)
+                                                                   for k in range(len(starts))]
+    if c is None:
+        starts = [0]
+    for k, (name, a) in enumerate(zip(names, starts, strict=True)):
+        b = starts[k + 1] if k + 1 < len(starts) else job.n_frames
+        off = a * 1_000_000_000 * fps.denominator // fps.numerator
+        end = b * 1_000_000_000 * fps.denominator // fps.numerator
+        sel = (t_ns >= off) & ((t_ns < end) if k + 1 < len(starts) else np.ones(len(t_ns), bool))
+        start = job.start_time_ns if k == 0 else snap_to_timecode(job.start_time_ns + off, fps)
+        write_gopro_mp4(
+            scene_dir / "raw_videos" / name, islice(frames, b - a), fps=fps, width=cfg.width, height=cfg.height,
+            accl=ImuSeries(t_ns=t_ns[sel] - off, xyz=accel[sel]), gyro=ImuSeries(t_ns=t_ns[sel] - off, xyz=gyro[sel]),
+            serial=job.serial, model=cfg.camera_model, start_time_ns=start, crf=cfg.crf,
+            bitrate=cfg.bitrate, readout_s=cfg.readout_s, on_frame=progress,
+        )
+    return names
 
 
 # Worker-process entry points (top level so they pickle under the spawn start method).

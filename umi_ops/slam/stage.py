@@ -32,6 +32,7 @@ from umi_ops import se3
 from umi_ops.artifacts import write_text_atomic
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import GripperGeometry, TagConfig
+from umi_ops.ingest.proxy import work_source
 from umi_ops.ingest.roles import no_mapping_reason
 from umi_ops.markers.stage import scene_intrinsics
 from umi_ops.slam.features import SiftExtractor, image_mask, iter_frames, learn_static_mask
@@ -227,19 +228,19 @@ def map_scene(
     if not rows:
         summary["reason"] = no_mapping_reason(videos.to_pylist())
     else:
-        w, h = int(rows[0]["width"]), int(rows[0]["height"])
+        _, w, h = work_source(rows[0])
         intr, _ = scene_intrinsics(scene_dir, w, h, cfg.intrinsics)
         excluded, _ = load_slam_mask(scene_dir)
         if excluded is None:  # no mask file: learn the gripper from pixels that never move
             cams = [r for r in videos.to_pylist() if r["status"] == "ok" and r["role"] in ("mapping", "demo")]
-            excluded = learn_static_mask([Path(r["path"]) for r in cams], (h, w))
+            excluded = learn_static_mask([work_source(r)[0] for r in cams], (h, w))
             map_dir.parent.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(map_dir.parent / LEARNED_MASK), excluded)
         mask = image_mask(intr, excluded)
-        ext = [(r["video_id"], Path(r["path"])) for r in videos.to_pylist()
+        ext = [(r["video_id"], work_source(r)[0]) for r in videos.to_pylist()
                if cfg.extend_map_with_demos and r["status"] == "ok" and r["role"] == "demo" and r["n_frames"]]
         try:
-            sm = build_map([(r["video_id"], Path(r["path"])) for r in rows], intr, map_dir, tags=cfg.tags, mask=mask,
+            sm = build_map([(r["video_id"], work_source(r)[0]) for r in rows], intr, map_dir, tags=cfg.tags, mask=mask,
                            extension_videos=ext,
                            accel_at=_accel_lookup(imu, frames, load_imu_alignment(cfg.calibration_dir or scene_dir)), opts=cfg.mapping, work_root=work_root,
                            progress=progress)
@@ -374,7 +375,7 @@ def localize_scene(
         fr = _rows_of(frames, r["video_id"]).sort_by("frame_idx")
         t_imu, acc, gyr = _imu_arrays(imu, r["video_id"], alignment)
         jobs.append(_VideoJob(
-            scene, r["video_id"], r["file_name"], str(r["path"]),
+            scene, r["video_id"], r["file_name"], str(work_source(r)[0]),
             None if r["gripper_id"] is None else int(r["gripper_id"]),
             fr.column("t_ns").to_numpy().astype(np.int64), t_imu, acc, gyr,
             str(Path(csv_dir) / f"{Path(r['file_name']).stem}_camera_trajectory.csv"),

@@ -1,0 +1,117 @@
+"""Decode each recording once: the working-resolution copy (*proxy*) that every later stage reads.
+
+A UMI user's GoPro records 2704x2028 at 59.94 fps; decoding that is the dominant cost of the whole
+chain on a CPU (about 12 frames/s on two cores). Ingest already decodes every frame once (the tag
+features of :func:`umi_ops.ingest.roles.content_features`); while it does, each frame is resized to
+the *working resolution* (:data:`WORK_WIDTH` wide, the aspect kept) and encoded into a proxy MP4
+that tag detection, mapping, localization, the dataset build and the episode viewer decode instead,
+at a fraction of the cost. A recording split into chapter files (GH01xxxx, GH02xxxx, ...) gets one
+proxy holding all its frames in order, so later stages see one continuous video.
+
+The proxy is written only where it helps: a recording at or below the working resolution in one
+file is read as it is (the default virtual camera's 640x480: no extra work, no extra file).
+Deterministic: the same input gives byte-identical proxies (one encoder thread, fixed settings).
+Written atomically (a hidden partial file renamed when complete).
+
+Why 640 px wide: tag detection and SLAM are measured at that resolution (widths under 1 mm, SLAM
+about 1 mm on the default camera); ``benchmarks/fidelity_speed.py --work-width`` measures other
+choices against speed on a HERO9-fidelity session (README, "Full-fidelity footage").
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from fractions import Fraction
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Self
+
+import av
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["PROXY_CRF", "WORK_WIDTH", "ProxyWriter", "needs_proxy", "work_size", "work_source"]
+
+#: Width of the working resolution (pixels); the height keeps the recording's aspect ratio.
+WORK_WIDTH = 640
+#: Constant quality of the proxy's H.264 (near-lossless at this size; about 1 ms a frame to encode).
+PROXY_CRF = 12
+
+
+def work_size(width: int, height: int, work_width: int = WORK_WIDTH) -> tuple[int, int]:
+    """The working resolution of a ``width`` x ``height`` recording (even sizes, aspect kept)."""
+    if width <= work_width:
+        return width, height
+    h = round(height * work_width / width / 2) * 2
+    return work_width, max(h, 2)
+
+
+def needs_proxy(width: int, height: int, n_chapters: int = 1, work_width: int = WORK_WIDTH) -> bool:
+    """Whether a recording is read through a proxy: above the working resolution, or split in chapters."""
+    return n_chapters > 1 or work_size(width, height, work_width) != (width, height)
+
+
+class ProxyWriter:
+    """Encodes decoded frames, resized to ``width`` x ``height``, into the proxy MP4 at ``path``.
+
+    Use as a context manager: the file appears under its name only when the block ends without an
+    error. :meth:`add` takes PyAV frames (any pixel format) and returns the working-resolution gray
+    image (the Y plane) for whoever needs it."""
+
+    def __init__(self, path: Path, width: int, height: int, fps: Fraction) -> None:
+        self.path = Path(path)
+        self.width, self.height, self.fps = int(width), int(height), Fraction(fps)
+        self.n = 0
+        self._tmp = self.path.with_name(f".{self.path.name}.partial")
+        self._container: av.container.OutputContainer | None = None
+        self._stream: av.video.stream.VideoStream | None = None
+
+    def __enter__(self) -> Self:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._container = av.open(str(self._tmp), mode="w", format="mp4")
+        s = self._container.add_stream("libx264", rate=self.fps)
+        s.width, s.height, s.pix_fmt = self.width, self.height, "yuv420p"
+        s.thread_count = 1  # one thread: the same bytes on every machine and run
+        s.options = {"crf": str(PROXY_CRF), "preset": "veryfast", "threads": "1"}
+        self._stream = s
+        return self
+
+    def add(self, frame: av.VideoFrame) -> NDArray[np.uint8]:
+        """Encode one frame; return its working-resolution gray image (H, W) uint8."""
+        assert self._container is not None and self._stream is not None, "use ProxyWriter as a context manager"
+        small = frame.reformat(width=self.width, height=self.height, format="yuv420p", interpolation="AREA")
+        small.pts = self.n
+        small.time_base = 1 / self.fps
+        for pkt in self._stream.encode(small):
+            self._container.mux(pkt)
+        self.n += 1
+        return np.asarray(small.to_ndarray(format="gray"), dtype=np.uint8)
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        container, self._container = self._container, None
+        try:
+            if container is not None:
+                if exc_type is None and self._stream is not None:
+                    for pkt in self._stream.encode(None):
+                        container.mux(pkt)
+                container.close()
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
+        if exc_type is not None or self.n == 0:
+            self._tmp.unlink(missing_ok=True)
+            return
+        with open(self._tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(self._tmp, self.path)
+
+
+def work_source(row: Mapping[str, Any]) -> tuple[Path, int, int]:
+    """``(file, width, height)`` that later stages decode for a ``videos`` row: its proxy when ingest
+    wrote one (``work_path``), else the recording itself (``path``)."""
+    path = row.get("work_path") or row["path"]
+    w = row.get("work_width") or row["width"]
+    h = row.get("work_height") or row["height"]
+    return Path(str(path)), int(w), int(h)
