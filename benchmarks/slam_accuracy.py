@@ -4,11 +4,15 @@ Usage::
 
     .venv/bin/python benchmarks/slam_accuracy.py [--seed 7] [--demos 4] [--unusable-s 0.3]
         [--unusable-kind blank] [--no-bimanual] [--root DIR] [--reuse] [--no-extend-map] [--self-calibrate]
+        [--camera hero9] [--readout-ms 8.744] [--scene NAME]
 
 Synthesizes (in ``--root``, default a temporary folder) a one-gripper ``cup_arrangement``
 session at 640x480 whose demo 0 has an unusable stretch (a blank surface for 0.3 s), and a
 two-gripper ``box_lift`` session; runs ingest, mapping and localization on each; prints
-(issue D's "Done when"):
+(issue D's "Done when"). ``--camera hero9`` records the one-gripper session with the HERO9-fidelity
+camera instead (2704x2028 at 59.94 fps, rolling shutter; processed through the working-resolution
+proxies as ``umi run`` does); ``--readout-ms`` overrides its readout (0: a global shutter, the twin
+that isolates what the rolling shutter costs):
 
 - TCP position / rotation error over all tracked frames (world frame, no alignment);
 - frames kept (tracked + inertial) and the state counts;
@@ -33,7 +37,7 @@ import pyarrow.parquet as pq
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.ingest.registry import scan_raw_videos
 from umi_ops.ingest.videos import ingest_scene
-from umi_ops.sim.session import SynthConfig, synthesize
+from umi_ops.sim.session import CAMERAS, SynthConfig, camera_settings, synthesize
 from umi_ops.slam.evaluate import relative_pose_errors, trajectory_errors
 from umi_ops.slam.stage import SlamConfig, localize_scene, map_scene
 
@@ -58,7 +62,8 @@ def run_slam(cfg: SynthConfig, reuse: bool, slam: SlamConfig | None = None) -> S
         print(f"[{cfg.scene}] synthesized in {time.perf_counter() - t:.0f} s")
     seconds: dict[str, float] = {}
     t = time.perf_counter()
-    res = ingest_scene(scene_dir, scan_raw_videos(scene_dir))
+    res = ingest_scene(scene_dir, scan_raw_videos(scene_dir),
+                       proxy_dir=Path(cfg.data_root) / "artifacts" / "proxies" / cfg.scene)
     seconds["ingest"] = time.perf_counter() - t
     out = Path(cfg.data_root) / "artifacts" / "bench" / cfg.scene
     t = time.perf_counter()
@@ -160,17 +165,26 @@ def main() -> int:
     ap.add_argument("--reuse", action="store_true", help="reuse sessions already synthesized in --root")
     ap.add_argument("--no-extend-map", action="store_true",
                     help="map from the mapping video alone (default: demo keyframes extend the map)")
+    ap.add_argument("--camera", default="default", choices=sorted(CAMERAS),
+                    help="virtual camera of the one-gripper session (hero9: 2.7K, 59.94 fps, rolling shutter)")
+    ap.add_argument("--readout-ms", type=float, default=None, help="override the camera's rolling-shutter readout")
+    ap.add_argument("--scene", default=None, help="scene name of the one-gripper session (default bench_cup_s<seed>)")
     ap.add_argument("--self-calibrate", action="store_true",
                     help="also run with intrinsics from `umi calibrate-camera` on a virtual calibration video")
     args = ap.parse_args()
     slam = SlamConfig(extend_map_with_demos=not args.no_extend_map)
     root = args.root or Path(tempfile.mkdtemp(prefix="umi_slam_bench_"))
     print(f"data root {root}")
-    single = SynthConfig(task="cup_arrangement", scene=f"bench_cup_s{args.seed}", demos=args.demos, seed=args.seed,
+    camera = camera_settings(args.camera)
+    if args.readout_ms is not None:
+        camera["readout_s"] = args.readout_ms / 1e3
+    single = SynthConfig(**camera, task="cup_arrangement", scene=args.scene or f"bench_cup_s{args.seed}",
+                         demos=args.demos, seed=args.seed,
                          data_root=root, unusable_s=args.unusable_s, unusable_kind=args.unusable_kind,
                          unusable_demos=(0,) if args.unusable_s > 0 and args.demos else None)
     print(f"== one gripper, {single.task}, seed {args.seed}, {args.demos} demos "
-          f"(demo 0 with a {args.unusable_s} s {args.unusable_kind} stretch)")
+          f"(demo 0 with a {args.unusable_s} s {args.unusable_kind} stretch), camera {args.camera}: "
+          f"{single.width}x{single.height} @ {float(single.fps):.2f} fps, readout {single.readout_s * 1e3:.3f} ms")
     base = report(run_slam(single, args.reuse, slam))
     if args.self_calibrate:
         intr = self_calibrated_intrinsics(root, args.seed)

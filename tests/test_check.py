@@ -22,6 +22,7 @@ def test_a_virtual_session_is_usable_and_says_what_it_holds(slam_session) -> Non
     facts = checks[0].facts
     assert facts["model"] == "HERO9 Black" and facts["serial"] != "none" and facts["IMU"].startswith("gyro 200 Hz")
     assert facts["stabilization"] == "off" and facts["lens"] == "Wide (VFOV W)"  # recorded as UMI sets a HERO9
+    assert facts["rolling shutter"] == "readout not recorded in this file"  # the default camera's global shutter
     assert "files usable" in res.output
 
 
@@ -41,6 +42,23 @@ def test_real_gopro_clips_say_why_they_cannot_be_used(shared_dir: Path) -> None:
 def test_the_real_umi_frame_shows_the_finger_and_table_tags(shared_dir: Path) -> None:
     c = check_file(shared_dir / "real" / "umi" / "hero9_frame_2704x2028.png")
     assert c.usable and c.finger_pairs == [0] and c.table_tag
+
+
+def test_a_file_without_imu_is_not_usable(tmp_path: Path) -> None:
+    """A GoPro-like MP4 whose GPMF track was dropped (what an editor's re-export does)."""
+    import numpy as np
+
+    from umi_ops.gopro.writer import ImuSeries, write_gopro_mp4
+
+    t = np.arange(0, 1_000_000_000, 5_000_000, dtype=np.int64)
+    imu = ImuSeries(t_ns=t, xyz=np.zeros((len(t), 3)))
+    frames = (np.full((120, 160, 3), 40 * k % 255, np.uint8) for k in range(30))
+    path = write_gopro_mp4(tmp_path / "GH010001.MP4", frames, fps=30, width=160, height=120, accl=imu, gyro=imu,
+                           serial="C3441000000001", start_time_ns=1_780_000_000_000_000_000, telemetry=False)
+    c = check_file(path, frames=2)
+    assert not c.usable and any("no GPMF telemetry" in p for p in c.problems), c.problems
+    res = CliRunner().invoke(app, ["check", str(path)])
+    assert res.exit_code == 1 and "GH010001.MP4" in res.output
 
 
 def test_a_broken_file_is_named_with_the_reason(tmp_path: Path) -> None:

@@ -119,6 +119,8 @@ def check_file(path: Path | str, tags: TagConfig | None = None, frames: int = 8)
                           "card (editors drop the gpmd track), on a HERO5 or later")
     else:
         c.facts["IMU"] = f"gyro {g.gyro.rate_hz:.0f} Hz, accelerometer {g.accl.rate_hz:.0f} Hz"
+    c.facts["rolling shutter"] = (f"readout {g.readout_s * 1e3:.2f} ms (SROT)" if g.readout_s is not None
+                                  else "readout not recorded in this file")
     c.facts["serial"] = g.serial or "none"
     if not g.serial:
         c.warnings.append("no camera serial (CASN): two grippers cannot be told apart by camera; name each video's "

@@ -11,7 +11,7 @@ proxy holding all its frames in order, so later stages see one continuous video.
 The proxy is written only where it helps: a recording at or below the working resolution in one
 file is read as it is (the default virtual camera's 640x480: no extra work, no extra file).
 Deterministic: the same input gives byte-identical proxies (one encoder thread, fixed settings).
-Written atomically (a hidden partial file renamed when complete).
+Written atomically (a hidden temporary file tagged with the writer's pid, renamed when complete).
 
 Why 640 px wide: tag detection and SLAM are measured at that resolution (widths under 1 mm, SLAM
 about 1 mm on the default camera); ``benchmarks/fidelity_speed.py --work-width`` measures other
@@ -21,6 +21,7 @@ choices against speed on a HERO9-fidelity session (README, "Full-fidelity footag
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Mapping
 from fractions import Fraction
 from pathlib import Path
@@ -31,10 +32,13 @@ import av
 import numpy as np
 from numpy.typing import NDArray
 
+from umi_ops.artifacts import sweep_dead_temps, temp_prefix
+
 __all__ = ["PROXY_CRF", "WORK_WIDTH", "ProxyWriter", "needs_proxy", "work_size", "work_source"]
 
-#: Width of the working resolution (pixels); the height keeps the recording's aspect ratio.
-WORK_WIDTH = 640
+#: Width of the working resolution (pixels); the height keeps the recording's aspect ratio. The environment
+#: variable ``UMI_WORK_WIDTH`` sets another (``benchmarks/fidelity_speed.py --work-width`` measures them).
+WORK_WIDTH = int(os.environ.get("UMI_WORK_WIDTH", "640"))
 #: Constant quality of the proxy's H.264 (near-lossless at this size; about 1 ms a frame to encode).
 PROXY_CRF = 12
 
@@ -63,12 +67,16 @@ class ProxyWriter:
         self.path = Path(path)
         self.width, self.height, self.fps = int(width), int(height), Fraction(fps)
         self.n = 0
-        self._tmp = self.path.with_name(f".{self.path.name}.partial")
+        self._tmp = self.path
         self._container: av.container.OutputContainer | None = None
         self._stream: av.video.stream.VideoStream | None = None
 
     def __enter__(self) -> Self:
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        sweep_dead_temps(self.path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=temp_prefix(self.path.name), suffix=".partial", dir=self.path.parent)
+        os.close(fd)
+        self._tmp = Path(tmp)
         self._container = av.open(str(self._tmp), mode="w", format="mp4")
         s = self._container.add_stream("libx264", rate=self.fps)
         s.width, s.height, s.pix_fmt = self.width, self.height, "yuv420p"

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from umi_ops import se3
+from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.slam.features import Features, SiftExtractor
 from umi_ops.slam.mapping import SceneMap, colmap_camera
 
@@ -215,6 +216,28 @@ def _spread(xy: FloatArray, age: NDArray[np.int64], n: int, shape: tuple[int, ..
     return np.sort(order[rank < cap])
 
 
+def rolling_shutter_correction(intr: FisheyeIntrinsics, readout_s: float, omega_at: Callable[[int], FloatArray | None]
+                               ) -> Callable[[int, FloatArray], FloatArray]:
+    """``correct(frame_idx, xy)``: pixels of a rolling-shutter frame moved to where a global shutter at the frame's
+    time (its middle row) would have seen them, from the camera's angular velocity during the readout.
+
+    Row ``v`` is read at ``dt = ((v + 0.5) / H - 0.5) * readout_s`` from the frame time; its rays are turned by
+    ``exp(omega * dt)`` (``omega_at(frame_idx)``: rad/s in the camera frame, None: no correction). The camera's
+    translation during the readout (a few mm) is left to the smoother."""
+    from scipy.spatial.transform import Rotation
+
+    def correct(frame_idx: int, xy: FloatArray) -> FloatArray:
+        omega = omega_at(frame_idx)
+        if omega is None or not len(xy):
+            return xy
+        dt = ((xy[:, 1] + 0.5) / intr.height - 0.5) * readout_s
+        rays = intr.unproject(xy)
+        turned = np.einsum("nij,nj->ni", Rotation.from_rotvec(dt[:, None] * omega[None, :]).as_matrix(), rays)
+        return intr.project(turned)
+
+    return correct
+
+
 def localize_frames(
     frames: Iterable[tuple[int, U8]],
     scene_map: SceneMap,
@@ -222,8 +245,12 @@ def localize_frames(
     extractor: SiftExtractor,
     opts: LocalizeOptions | None = None,
     progress: Callable[[int], None] | None = None,
+    correct: Callable[[int, FloatArray], FloatArray] | None = None,
 ) -> list[VisualPose]:
-    """Visual poses of ``(frame_idx, gray)`` frames in the map's world frame, one per frame."""
+    """Visual poses of ``(frame_idx, gray)`` frames in the map's world frame, one per frame.
+
+    ``correct(frame_idx, xy)`` (e.g. :func:`rolling_shutter_correction`) maps tracked pixels to the ones the pose is
+    solved from; tracking itself follows the pixels as seen."""
     opts = opts or LocalizeOptions()
     solver = _Solver(scene_map, opts)
     out: list[VisualPose] = []
@@ -284,12 +311,13 @@ def localize_frames(
             t_pid = np.concatenate([pts, t_pid[fresh]])
             t_age = np.concatenate([np.zeros(len(pts), np.int64), t_age[fresh]])
         # 4. Pose.
-        sol = solver.solve(t_xy, index.points[t_pid]) if len(t_xy) >= opts.min_inliers else None
+        s_xy = correct(int(frame_idx), t_xy) if correct is not None else t_xy
+        sol = solver.solve(s_xy, index.points[t_pid]) if len(t_xy) >= opts.min_inliers else None
         pose = None
         n_in, rms = 0, float("nan")
         if sol is not None:
             T, inl = sol
-            err = solver.reprojection(T, t_xy, index.points[t_pid])
+            err = solver.reprojection(T, s_xy, index.points[t_pid])
             good = inl & (err < opts.max_error_px)
             n_in = int(good.sum())
             if n_in >= opts.min_inliers:

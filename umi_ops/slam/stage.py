@@ -36,7 +36,13 @@ from umi_ops.ingest.proxy import work_source
 from umi_ops.ingest.roles import no_mapping_reason
 from umi_ops.markers.stage import scene_intrinsics
 from umi_ops.slam.features import SiftExtractor, image_mask, iter_frames, learn_static_mask
-from umi_ops.slam.localize import LocalizeOptions, MapIndex, VisualPose, localize_frames
+from umi_ops.slam.localize import (
+    LocalizeOptions,
+    MapIndex,
+    VisualPose,
+    localize_frames,
+    rolling_shutter_correction,
+)
 from umi_ops.slam.mapping import MapOptions, MappingError, SceneMap, build_map, load_map
 from umi_ops.slam.smoother import SmoothOptions, smooth_video
 
@@ -128,6 +134,7 @@ class SlamConfig:
     extend_map_with_demos: bool = True  # add demo keyframes to the map (see build_map): 1.7 -> 1.2 mm
     intrinsics: FisheyeIntrinsics | None = None  # overrides the scene's camera_intrinsics.json
     calibration_dir: Path | None = None  # where imu_camera_alignment.json is looked for (default: the scene)
+    rolling_shutter: bool = True  # turn each row's keypoints to the frame time by the gyro (videos.readout_ms)
 
 
 MASK_NAMES = ("slam_mask.png", "masks/mask_slam_mask.png", "masks/slam_mask.png")
@@ -288,6 +295,7 @@ class _VideoJob:
     accel: FloatArray
     gyro: FloatArray
     csv_path: str
+    readout_s: float = 0.0  # rolling shutter (videos.readout_ms); 0: a global shutter
 
 
 def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8] | None,
@@ -297,7 +305,18 @@ def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8]
     index = MapIndex(sm)
     extractor = SiftExtractor(image_mask(sm.intrinsics, mask_excluded), max_features=cfg.mapping.max_features)
     n = len(job.t_ns)
-    found = localize_frames(iter_frames(job.path), sm, index, extractor, cfg.localize)
+    correct = None
+    if cfg.rolling_shutter and job.readout_s > 0 and len(job.imu_t_ns) > 1:
+        gyro_t = (job.imu_t_ns - job.imu_t_ns[0]).astype(np.float64)
+        frame_t = (job.t_ns - job.imu_t_ns[0]).astype(np.float64)
+
+        def omega_at(k: int) -> FloatArray | None:
+            if not 0 <= k < len(frame_t):
+                return None
+            return np.array([np.interp(frame_t[k], gyro_t, job.gyro[:, i]) for i in range(3)])
+
+        correct = rolling_shutter_correction(sm.intrinsics, job.readout_s, omega_at)
+    found = localize_frames(iter_frames(job.path), sm, index, extractor, cfg.localize, correct=correct)
     reason = None
     vis: list[VisualPose | None] = list(found[:n])
     if len(found) != n:
@@ -379,6 +398,7 @@ def localize_scene(
             None if r["gripper_id"] is None else int(r["gripper_id"]),
             fr.column("t_ns").to_numpy().astype(np.int64), t_imu, acc, gyr,
             str(Path(csv_dir) / f"{Path(r['file_name']).stem}_camera_trajectory.csv"),
+            float(r.get("readout_ms") or 0.0) / 1e3,
         ))
     tables: list[pa.Table] = []
     rows: list[dict[str, object]] = []

@@ -1,0 +1,155 @@
+"""The per-scene chain at a real GoPro's fidelity, against the cost of decoding the video once.
+
+Usage::
+
+    .venv/bin/python benchmarks/fidelity_speed.py [--root DIR] [--demos 4] [--seed 7] [--reuse]
+        [--camera hero9] [--work-width 640]
+
+Synthesizes (unless ``--reuse`` finds it in ``--root``) a ``cup_arrangement`` session with the
+``hero9`` virtual camera (2704x2028 at 59.94 fps, 60 Mbit/s H.264, rolling shutter): mapping,
+gripper calibration and ``--demos`` demonstrations. Then, in one run on this machine:
+
+1. the **decode floor**: one PyAV decode pass over every video of the scene (frames decoded and
+   dropped, the decoder's own threads), the least any pipeline that looks at every frame pays;
+2. the **chain**: ``umi run SCENE`` (the Dagster ``scene_job``, ingest through episodes, then the
+   catalog) in a fresh data root holding only this scene, its wall time, and its peak memory (the
+   resident memory of the process and all its children together, sampled every 0.2 s).
+
+Prints the ratio chain / floor (target <= 2.0) and the peak (target <= 4 GB), with the time of each
+stage from the run's Dagster step statistics. Asserts nothing: these machines are shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import av
+import psutil
+
+from umi_ops.sim.session import CAMERAS, SynthConfig, synthesize
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def decode_floor(videos: list[Path]) -> tuple[float, int]:
+    """Seconds to decode every frame of ``videos`` once (frames dropped), and the number of frames."""
+    n = 0
+    t = time.perf_counter()
+    for p in videos:
+        with av.open(str(p)) as c:
+            s = c.streams.video[0]
+            s.thread_type = "AUTO"
+            for _ in c.decode(s):
+                n += 1
+    return time.perf_counter() - t, n
+
+
+class PeakMemory:
+    """Samples the summed resident memory of a process and its descendants until stopped."""
+
+    def __init__(self, pid: int, every_s: float = 0.2) -> None:
+        self.proc, self.every_s, self.peak = psutil.Process(pid), every_s, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                procs = [self.proc, *self.proc.children(recursive=True)]
+            except psutil.NoSuchProcess:
+                return
+            total = 0
+            for p in procs:
+                try:
+                    total += p.memory_info().rss
+                except psutil.Error:
+                    pass
+            self.peak = max(self.peak, total)
+            self._stop.wait(self.every_s)
+
+    def stop(self) -> int:
+        self._stop.set()
+        self._thread.join()
+        return self.peak
+
+
+def step_seconds(root: Path) -> list[tuple[str, float]]:
+    """(step, seconds) of the newest scene_job run in ``root``'s Dagster instance."""
+    from pipelines.run import instance_for
+
+    instance = instance_for(root)
+    runs = [r for r in instance.get_runs(limit=20) if r.job_name == "scene_job"]
+    if not runs:
+        return []
+    stats = instance.get_run_step_stats(runs[0].run_id)
+    return [(s.step_key, (s.end_time or 0) - (s.start_time or 0)) for s in sorted(stats, key=lambda s: s.start_time or 0)]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--root", type=Path, default=None, help="where the session is synthesized (default: a temp folder)")
+    ap.add_argument("--scene", default="hero9_cup")
+    ap.add_argument("--demos", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--camera", default="hero9", choices=sorted(CAMERAS))
+    ap.add_argument("--reuse", action="store_true", help="reuse the session already synthesized in --root")
+    ap.add_argument("--work-width", type=int, default=None,
+                    help="working resolution (px wide) of the proxies (default: umi_ops.ingest.proxy.WORK_WIDTH)")
+    args = ap.parse_args()
+    root = args.root or Path(tempfile.mkdtemp(prefix="umi_fidelity_"))
+    scene_dir = root / "sessions" / args.scene
+    cfg = SynthConfig(**CAMERAS[args.camera], scene=args.scene, demos=args.demos, seed=args.seed, data_root=root)
+    if not (args.reuse and (scene_dir / "raw_videos").is_dir()):
+        t = time.perf_counter()
+        synthesize(cfg)
+        print(f"synthesized {scene_dir} in {time.perf_counter() - t:.0f} s")
+    videos = sorted(p for p in (scene_dir / "raw_videos").iterdir() if p.suffix.upper() == ".MP4")
+    with av.open(str(videos[0])) as c:
+        s = c.streams.video[0]
+        mode = f"{s.codec_context.width}x{s.codec_context.height} @ {float(s.average_rate):.2f} fps, {s.codec_context.name}"
+    size = sum(p.stat().st_size for p in videos)
+    print(f"scene {args.scene}: {len(videos)} videos, {mode}, {size / 1e9:.2f} GB")
+
+    floor_s, n_frames = decode_floor(videos)
+    print(f"decode floor: {floor_s:.1f} s for {n_frames} frames ({n_frames / floor_s:.1f} frames/s)")
+
+    # The chain in a fresh data root holding only this scene (a link to its folder: raw inputs untouched).
+    run_root = Path(tempfile.mkdtemp(prefix="umi_fidelity_run_", dir=root))
+    (run_root / "sessions").mkdir()
+    (run_root / "sessions" / args.scene).symlink_to(scene_dir.resolve(), target_is_directory=True)
+    env = dict(os.environ, UMI_DATA=str(run_root), DAGSTER_HOME=str(run_root / "dagster_home"))
+    if args.work_width:
+        env["UMI_WORK_WIDTH"] = str(args.work_width)
+    umi = Path(sys.executable).with_name("umi")
+    t = time.perf_counter()
+    proc = subprocess.Popen([str(umi), "run", args.scene, "--data-root", str(run_root)], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    mem = PeakMemory(proc.pid)
+    out, _ = proc.communicate()
+    chain_s = time.perf_counter() - t
+    peak = mem.stop()
+    print(out.rstrip())
+    if proc.returncode != 0:
+        print(f"umi run failed (exit {proc.returncode})")
+        return 1
+    print("stage seconds (Dagster step statistics):")
+    for step, sec in step_seconds(run_root):
+        print(f"  {step:<28} {sec:7.1f} s")
+    print(f"chain (umi run, ingest through episodes and the catalog): {chain_s:.1f} s")
+    print(f"chain / decode floor: {chain_s / floor_s:.2f} (target <= 2.0)")
+    print(f"peak memory (process tree, resident): {peak / 2**30:.2f} GiB (target <= 4 GB = {4e9 / 2**30:.2f} GiB)")
+    shutil.rmtree(run_root / "dagster_home", ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
