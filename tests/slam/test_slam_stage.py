@@ -73,7 +73,7 @@ def test_unreadable_demo_is_all_lost_with_a_reason(ingested, mapped, tmp_path: P
         if r["role"] == "demo":
             broken = tmp_path / "broken.MP4"
             broken.write_bytes(Path(r["path"]).read_bytes()[:1000])
-            r["path"] = str(broken)
+            r["path"] = r["work_path"] = str(broken)  # the file the stage decodes
     videos = pa.Table.from_pylist(rows, schema=res.videos.schema)
     loc = localize_scene("slam", scene_dir, videos, res.frames, res.imu, m["map_summary"], tmp_path / "csv",
                          config=None)
