@@ -4,7 +4,7 @@ Usage::
 
     .venv/bin/python benchmarks/slam_accuracy.py [--seed 7] [--demos 4] [--unusable-s 0.3]
         [--unusable-kind blank] [--no-bimanual] [--root DIR] [--reuse] [--no-extend-map] [--self-calibrate]
-        [--camera hero9] [--readout-ms 8.744] [--scene NAME]
+        [--camera hero9] [--readout-ms 8.744] [--scene NAME] [--no-rolling-shutter]
 
 Synthesizes (in ``--root``, default a temporary folder) a one-gripper ``cup_arrangement``
 session at 640x480 whose demo 0 has an unusable stretch (a blank surface for 0.3 s), and a
@@ -168,11 +168,13 @@ def main() -> int:
     ap.add_argument("--camera", default="default", choices=sorted(CAMERAS),
                     help="virtual camera of the one-gripper session (hero9: 2.7K, 59.94 fps, rolling shutter)")
     ap.add_argument("--readout-ms", type=float, default=None, help="override the camera's rolling-shutter readout")
+    ap.add_argument("--no-rolling-shutter", action="store_true",
+                    help="track with the global-shutter model (no per-row keypoint correction) to see what it costs")
     ap.add_argument("--scene", default=None, help="scene name of the one-gripper session (default bench_cup_s<seed>)")
     ap.add_argument("--self-calibrate", action="store_true",
                     help="also run with intrinsics from `umi calibrate-camera` on a virtual calibration video")
     args = ap.parse_args()
-    slam = SlamConfig(extend_map_with_demos=not args.no_extend_map)
+    slam = SlamConfig(extend_map_with_demos=not args.no_extend_map, rolling_shutter=not args.no_rolling_shutter)
     root = args.root or Path(tempfile.mkdtemp(prefix="umi_slam_bench_"))
     print(f"data root {root}")
     camera = camera_settings(args.camera)

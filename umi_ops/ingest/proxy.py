@@ -21,7 +21,9 @@ choices against speed on a HERO9-fidelity session (README, "Full-fidelity footag
 from __future__ import annotations
 
 import os
+import queue
 import tempfile
+import threading
 from collections.abc import Mapping
 from fractions import Fraction
 from pathlib import Path
@@ -70,6 +72,11 @@ class ProxyWriter:
         self._tmp = self.path
         self._container: av.container.OutputContainer | None = None
         self._stream: av.video.stream.VideoStream | None = None
+        # The encoder runs in its own thread (PyAV lets go of the GIL while it codes), beside the decoder's
+        # threads, which leave part of a core idle; frames reach it in order, so the bytes do not change.
+        self._queue: queue.Queue[av.VideoFrame | None] = queue.Queue(maxsize=16)
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
 
     def __enter__(self) -> Self:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -83,7 +90,22 @@ class ProxyWriter:
         s.thread_count = 1  # one thread: the same bytes on every machine and run
         s.options = {"crf": str(PROXY_CRF), "preset": "veryfast", "threads": "1"}
         self._stream = s
+        self._thread = threading.Thread(target=self._encode_all, name=f"proxy {self.path.name}", daemon=True)
+        self._thread.start()
         return self
+
+    def _encode_all(self) -> None:
+        assert self._container is not None and self._stream is not None
+        try:
+            while (frame := self._queue.get()) is not None:
+                for pkt in self._stream.encode(frame):
+                    self._container.mux(pkt)
+            for pkt in self._stream.encode(None):
+                self._container.mux(pkt)
+        except BaseException as e:  # noqa: BLE001 - whatever it is, the caller's thread re-raises it
+            self._error = e
+            while self._queue.get() is not None:  # let the producer finish
+                pass
 
     def add(self, frame: av.VideoFrame) -> NDArray[np.uint8]:
         """Encode one frame; return its working-resolution gray image (H, W) uint8."""
@@ -91,20 +113,24 @@ class ProxyWriter:
         small = frame.reformat(width=self.width, height=self.height, format="yuv420p", interpolation="AREA")
         small.pts = self.n
         small.time_base = 1 / self.fps
-        for pkt in self._stream.encode(small):
-            self._container.mux(pkt)
+        gray = np.asarray(small.to_ndarray(format="gray"), dtype=np.uint8)
+        if self._error is not None:
+            raise self._error
+        self._queue.put(small)
         self.n += 1
-        return np.asarray(small.to_ndarray(format="gray"), dtype=np.uint8)
+        return gray
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
         container, self._container = self._container, None
         try:
             if container is not None:
-                if exc_type is None and self._stream is not None:
-                    for pkt in self._stream.encode(None):
-                        container.mux(pkt)
                 container.close()
+            if self._error is not None and exc_type is None:
+                raise self._error
         except BaseException:
             self._tmp.unlink(missing_ok=True)
             raise

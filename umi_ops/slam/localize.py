@@ -12,7 +12,7 @@ pose; the inertial smoother (:mod:`umi_ops.slam.smoother`) bridges it or marks i
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -46,6 +46,15 @@ class LocalizeOptions:
     max_track_age: int = 12  # frames a KLT track may go without a descriptor match
     seed: int = 0
 
+    def at_fps(self, fps: float) -> LocalizeOptions:
+        """The same options in time at another frame rate: the frame counts above are tuned at 29.97 fps, so a
+        59.94 fps video refreshes its SIFT matches every 10 frames (1/6 s) instead of every 5."""
+        k = max(1, round(fps / 29.97)) if fps > 0 else 1
+        if k == 1:
+            return self
+        return replace(self, refresh_every=self.refresh_every * k, relocalize_every=self.relocalize_every * k,
+                       recover_frames=self.recover_frames * k, max_track_age=self.max_track_age * k)
+
 
 @dataclass(frozen=True)
 class VisualPose:
@@ -71,7 +80,7 @@ class MapIndex:
         for image in sorted(rec.images.values(), key=lambda im: im.name):
             if not image.has_pose or image.name not in by_name:
                 continue
-            feats: Features = by_name[image.name].features
+            feats: Features = by_name[image.name].feats
             rows, pidx = [], []
             for k, p2 in enumerate(image.points2D):
                 if p2.has_point3D() and k < len(feats):

@@ -77,9 +77,16 @@ class Keyframe:
     video_id: str
     frame_idx: int
     gray: U8
-    features: Features
+    features: Features | None  # None until :func:`describe_keyframes` (only the keyframes the map keeps)
     tag_corners: FloatArray | None  # (4,2) px of the table tag, ArUco order
     name: str = ""
+
+    @property
+    def feats(self) -> Features:
+        """The keyframe's features (after :func:`describe_keyframes`)."""
+        if self.features is None:
+            raise ValueError(f"keyframe {self.video_id}:{self.frame_idx} has no features yet (describe_keyframes)")
+        return self.features
 
 
 @dataclass
@@ -131,7 +138,10 @@ def select_keyframes(
     opts: MapOptions,
 ) -> list[Keyframe]:
     """Keyframes of one video, chosen by motion: the first frame, then each frame whose KLT
-    flow from the last keyframe exceeds ``keyframe_flow_px`` or that lost too many corners."""
+    flow from the last keyframe exceeds ``keyframe_flow_px`` or that lost too many corners.
+
+    Their features and table tag are found later (:func:`describe_keyframes`), for the keyframes the map
+    keeps only: SIFT is most of the cost, and a demo gives many more keyframes than the map takes from it."""
     out: list[Keyframe] = []
     ref_pts: FloatArray | None = None
     n_ref = 1
@@ -151,14 +161,20 @@ def select_keyframes(
         prev = gray
         if not take:
             continue
-        feats = extractor(gray)
-        tags = [d for d in detector.detect(gray) if d.tag_id == detector.tags.table_tag_id]
-        out.append(Keyframe(video_id, int(frame_idx), gray, feats, tags[0].corners if tags else None))
+        out.append(Keyframe(video_id, int(frame_idx), gray, None, None))
         corners = cv2.goodFeaturesToTrack(gray, 300, 0.01, 8, mask=extractor.mask)
         ref_pts = corners.reshape(-1, 2).astype(np.float64) if corners is not None else np.zeros((0, 2))
         cur_pts = ref_pts.copy()
         n_ref = max(len(ref_pts), 1)
     return out
+
+
+def describe_keyframes(keyframes: Sequence[Keyframe], extractor: SiftExtractor, detector: TagDetector) -> None:
+    """Fill in each keyframe's SIFT features and table tag corners (in place)."""
+    for kf in keyframes:
+        kf.features = extractor(kf.gray)
+        tags = [d for d in detector.detect(kf.gray) if d.tag_id == detector.tags.table_tag_id]
+        kf.tag_corners = tags[0].corners if tags else None
 
 
 def _retrieval_pairs(keyframes: list[Keyframe], k: int, min_gap: int) -> list[tuple[int, int]]:
@@ -346,6 +362,7 @@ def build_map(
         keyframes = [keyframes[int(i * step)] for i in range(opts.max_keyframes)]
     if len(keyframes) < 3:
         raise MappingError(f"only {len(keyframes)} keyframe(s) in the mapping video(s): the camera barely moved")
+    describe_keyframes(keyframes, extractor, detector)
     for i, kf in enumerate(keyframes):
         safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in kf.video_id)
         kf.name = f"kf{i:04d}_{safe}_{kf.frame_idx:06d}.png"
@@ -381,13 +398,13 @@ def save_map(sm: SceneMap, out_dir: Path) -> Path:
         (tmp / "colmap").mkdir()
         sm.reconstruction.write(str(tmp / "colmap"))
         kfs = sm.keyframes
-        counts = np.array([len(k.features) for k in kfs], dtype=np.int64)
+        counts = np.array([len(k.feats) for k in kfs], dtype=np.int64)
         np.savez_compressed(
             tmp / "keyframes.npz",
             names=np.array([k.name for k in kfs]), video_ids=np.array([k.video_id for k in kfs]),
             frame_idx=np.array([k.frame_idx for k in kfs], dtype=np.int64), counts=counts,
-            xy=np.concatenate([k.features.xy for k in kfs]), scale_ori=np.concatenate([k.features.scale_ori for k in kfs]),
-            desc=np.concatenate([k.features.desc for k in kfs]),
+            xy=np.concatenate([k.feats.xy for k in kfs]), scale_ori=np.concatenate([k.feats.scale_ori for k in kfs]),
+            desc=np.concatenate([k.feats.desc for k in kfs]),
             tag_corners=np.array([k.tag_corners if k.tag_corners is not None else np.full((4, 2), np.nan) for k in kfs]),
         )
         sm.intrinsics.save(tmp / "camera_intrinsics.json")
@@ -454,7 +471,7 @@ def _sfm(
     db = pycolmap.Database.open(db_path)
     try:
         for image in db.read_all_images():
-            f = by_name[image.name].features
+            f = by_name[image.name].feats
             db.write_keypoints(image.image_id, f.colmap_keypoints)
             db.write_descriptors(image.image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, f.desc))
     finally:

@@ -316,7 +316,8 @@ def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8]
             return np.array([np.interp(frame_t[k], gyro_t, job.gyro[:, i]) for i in range(3)])
 
         correct = rolling_shutter_correction(sm.intrinsics, job.readout_s, omega_at)
-    found = localize_frames(iter_frames(job.path), sm, index, extractor, cfg.localize, correct=correct)
+    fps = (len(job.t_ns) - 1) / ((job.t_ns[-1] - job.t_ns[0]) / 1e9) if len(job.t_ns) > 1 and job.t_ns[-1] > job.t_ns[0] else 0.0
+    found = localize_frames(iter_frames(job.path), sm, index, extractor, cfg.localize.at_fps(fps), correct=correct)
     reason = None
     vis: list[VisualPose | None] = list(found[:n])
     if len(found) != n:
