@@ -45,6 +45,8 @@ def main(
     height: int | None = typer.Option(None, help="Video height (default: the camera's)."),
     fps: str | None = typer.Option(None, help="Frame rate, e.g. 30000/1001 or 60000/1001 (default: the camera's)."),
     mirrors: bool = typer.Option(True, "--mirrors/--no-mirrors", help="Render the side mirrors."),
+    chapter_s: float = typer.Option(0.0, help="Split recordings into chapter files of this many seconds "
+                                                "(GH01nnnn, GH02nnnn, ... as a GoPro does at 4 GB); 0: never."),
     workers: int = typer.Option(2, help="Parallel render processes."),
     overwrite: bool = typer.Option(False, help="Replace an existing scene folder."),
     unusable_s: float = _UNUSABLE_S_OPTION,
@@ -68,7 +70,7 @@ def main(
         if fps is not None:
             cam["fps"] = Fraction(fps)
         cfg = SynthConfig(
-            task=task, scene=scene, demos=demos, seed=seed, grippers=grippers, **cam, mirrors=mirrors, workers=workers, overwrite=overwrite,
+            task=task, scene=scene, demos=demos, seed=seed, grippers=grippers, **cam, mirrors=mirrors, chapter_s=chapter_s, workers=workers, overwrite=overwrite,
             data_root=resolve_root(data_root), unusable_s=unusable_s, unusable_kind=unusable_kind,
             unusable_demos=only, reach_out_demos=_indices(reach_out_demos, "--reach-out-demos"),
         )
