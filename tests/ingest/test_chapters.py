@@ -21,13 +21,13 @@ from umi_ops.ingest.videos import chapter_name, chapter_of, ingest_scene
 
 
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory: pytest.TempPathFactory, make_tiny_config: Any) -> tuple[Any, Any]:
+def sessions(tiny_session: Any, tmp_path_factory: pytest.TempPathFactory, make_tiny_config: Any) -> tuple[Any, Any]:
+    """The tiny session, and the same session recorded with every recording split into chapters."""
     from umi_ops.sim.session import synthesize
 
-    whole = synthesize(make_tiny_config(tmp_path_factory.mktemp("whole"), scene="whole"))
-    demo_s = next(v["duration_s"] for v in whole.videos if v["role"] == "demo")
+    demo_s = next(v["duration_s"] for v in tiny_session.videos if v["role"] == "demo")
     split = synthesize(make_tiny_config(tmp_path_factory.mktemp("split"), scene="split", chapter_s=demo_s / 2.9))
-    return whole, split
+    return tiny_session, split
 
 
 def _ingest(scene_dir: Path, proxies: Path) -> Any:
