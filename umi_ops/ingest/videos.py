@@ -10,7 +10,11 @@ into three tables, each with its schema defined once here:
   with a name as the camera writes it, GH010001.MP4 or GX.., GOPR.., GP.., before any other, then the
   first by name) or
   ``rejected`` (a usable video that the pipeline must not use, e.g. an unpaired demo in a
-  two-camera scene; ``error`` says why). Role, gripper and pairing: :mod:`umi_ops.ingest.roles`.
+  two-camera scene; ``error`` says why) or ``chapter`` (a later chapter file of a recording the
+  camera split, GH02xxxx..: the first chapter's row is the whole recording, ``chapters`` lists
+  its files; see :func:`chapter_of`). Role, gripper and pairing: :mod:`umi_ops.ingest.roles`.
+  ``work_path`` is the file later stages decode: the working-resolution proxy written while
+  the recording is decoded here (:mod:`umi_ops.ingest.proxy`), or the recording itself.
 - ``frames`` (:data:`FRAMES_SCHEMA`): one row per video frame of the ``ok`` and ``rejected``
   videos, sorted by ``video_id, frame_idx``. ``t_ns`` is ``start_t_ns`` plus the frame's
   sample time of the video track's ``stts`` table, so variable frame timing is kept as
