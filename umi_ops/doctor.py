@@ -66,7 +66,8 @@ def diagnose(root: Path, scene: str) -> list[Problem]:
             return [Problem("catalog", scene, "the scene is not in the catalog",
                             f"check the folder name under sessions/, then `umi run {scene}`")]
         out = [Problem("videos", str(v["file_name"]), str(v["error"] or v["status"]),
-                       _VIDEO_REMEDY.get(str(v["status"]), "see the reason")) for v in videos if v["status"] != "ok"]
+                       _VIDEO_REMEDY.get(str(v["status"]), "see the reason")) for v in videos
+               if v["status"] not in ("ok", "chapter")]  # a chapter row is part of its recording's row
         roles = {v["role"] for v in videos if v["status"] == "ok"}
         for role, what in (("mapping", "a mapping video (a slow scan of the table with the table tag in view)"),
                            ("gripper_calibration", "a gripper calibration video (fingers fully closed and opened)"),
