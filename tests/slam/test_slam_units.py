@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from fractions import Fraction
+from pathlib import Path
+
+import av
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from umi_ops import se3
+from umi_ops.slam.features import frame_stride, iter_frames
 from umi_ops.slam.smoother import frame_states, smooth_video
 from umi_ops.slam.stage import umi_camera_trajectory_csv
 
@@ -25,6 +30,38 @@ def test_frame_states_bridge_short_gaps_only() -> None:
     assert s[95:] == ["inertial"] * 5
     assert s[10] == "tracked"
     assert frame_states(t, np.zeros(100, dtype=bool), 1.0, 0.25) == ["lost"] * 100
+
+
+def test_frames_the_front_end_skipped_are_tracked_between_tracked_ones() -> None:
+    t = np.arange(20) / 59.94
+    looked = np.zeros(20, dtype=bool)
+    looked[::2] = True  # every other frame, as at 59.94 fps
+    tracked = looked.copy()
+    tracked[10] = False  # looked at, no pose: frames 9 and 11 have a tracked neighbour on one side only
+    s = frame_states(t, tracked, 1.0, 0.25, looked_at=looked)
+    assert s[1] == s[3] == s[7] == "tracked"  # between two tracked looked-at frames
+    assert s[9] == s[10] == s[11] == "inertial"  # bridged by the IMU across the failed frame
+    assert s[19] == "inertial"  # after the last looked-at frame
+    assert frame_states(t, tracked, 1.0, 0.25)[1] == "inertial"  # without looked_at: no visual pose, bridged
+
+
+@pytest.mark.parametrize(("rate", "stride"), [(Fraction(30000, 1001), 1), (Fraction(60000, 1001), 2)])
+def test_a_strided_read_gives_the_same_frames_at_their_own_indices(tmp_path: Path, rate: Fraction, stride: int) -> None:
+    path = tmp_path / "clip.mp4"
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=rate)
+        s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
+        for k in range(9):
+            img = np.full((48, 64, 3), 20 * k, np.uint8)
+            for pkt in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(pkt)
+        for pkt in s.encode(None):
+            c.mux(pkt)
+    assert frame_stride(path, 30.0) == stride
+    every = dict(iter_frames(path))
+    some = list(iter_frames(path, stride))
+    assert [k for k, _ in some] == list(range(0, 9, stride))
+    assert all(np.array_equal(g, every[k]) for k, g in some)
 
 
 def test_umi_csv_layout() -> None:

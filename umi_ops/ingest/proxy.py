@@ -36,13 +36,17 @@ from numpy.typing import NDArray
 
 from umi_ops.artifacts import sweep_dead_temps, temp_prefix
 
-__all__ = ["PROXY_CRF", "WORK_WIDTH", "ProxyWriter", "needs_proxy", "work_size", "work_source"]
+__all__ = ["PROXY_CRF", "PROXY_PRESET", "WORK_WIDTH", "ProxyWriter", "needs_proxy", "work_size", "work_source"]
 
 #: Width of the working resolution (pixels); the height keeps the recording's aspect ratio. The environment
 #: variable ``UMI_WORK_WIDTH`` sets another (``benchmarks/fidelity_speed.py --work-width`` measures them).
 WORK_WIDTH = int(os.environ.get("UMI_WORK_WIDTH", "640"))
-#: Constant quality of the proxy's H.264 (near-lossless at this size; about 1 ms a frame to encode).
+#: Constant quality of the proxy's H.264 (near-lossless at this size: 50 dB PSNR against the resized frame).
 PROXY_CRF = 12
+#: x264's fastest preset (no CABAC, no B-frames): measured at 640x480 against ``veryfast``, about 1 ms a frame to
+#: encode instead of 3 and 1.3 ms to decode instead of 2.1 (the proxy is decoded by four later stages), for files
+#: five times larger (about 22 kB a frame, 10 Mbit/s at 59.94 fps).
+PROXY_PRESET = "ultrafast"
 
 
 def work_size(width: int, height: int, work_width: int = WORK_WIDTH) -> tuple[int, int]:
@@ -69,7 +73,7 @@ class ProxyWriter:
         self.path = Path(path)
         self.width, self.height, self.fps = int(width), int(height), Fraction(fps)
         self.n = 0
-        self._tmp = self.path
+        self._tmp: Path | None = None
         self._container: av.container.OutputContainer | None = None
         self._stream: av.video.stream.VideoStream | None = None
         # The encoder runs in its own thread (PyAV lets go of the GIL while it codes), beside the decoder's
@@ -88,7 +92,7 @@ class ProxyWriter:
         s = self._container.add_stream("libx264", rate=self.fps)
         s.width, s.height, s.pix_fmt = self.width, self.height, "yuv420p"
         s.thread_count = 1  # one thread: the same bytes on every machine and run
-        s.options = {"crf": str(PROXY_CRF), "preset": "veryfast", "threads": "1"}
+        s.options = {"crf": str(PROXY_CRF), "preset": PROXY_PRESET, "threads": "1"}
         self._stream = s
         self._thread = threading.Thread(target=self._encode_all, name=f"proxy {self.path.name}", daemon=True)
         self._thread.start()
@@ -107,18 +111,18 @@ class ProxyWriter:
             while self._queue.get() is not None:  # let the producer finish
                 pass
 
-    def add(self, frame: av.VideoFrame) -> NDArray[np.uint8]:
-        """Encode one frame; return its working-resolution gray image (H, W) uint8."""
+    def add(self, frame: av.VideoFrame, gray: bool = True) -> NDArray[np.uint8] | None:
+        """Encode one frame; return its working-resolution gray image (H, W) uint8 (None when not ``gray``)."""
         assert self._container is not None and self._stream is not None, "use ProxyWriter as a context manager"
         small = frame.reformat(width=self.width, height=self.height, format="yuv420p", interpolation="AREA")
         small.pts = self.n
         small.time_base = 1 / self.fps
-        gray = np.asarray(small.to_ndarray(format="gray"), dtype=np.uint8)
+        image = np.asarray(small.to_ndarray(format="gray"), dtype=np.uint8) if gray else None
         if self._error is not None:
             raise self._error
         self._queue.put(small)
         self.n += 1
-        return gray
+        return image
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
@@ -126,20 +130,23 @@ class ProxyWriter:
             self._queue.put(None)
             self._thread.join()
         container, self._container = self._container, None
+        tmp = self._tmp
+        if tmp is None:  # never entered
+            return
         try:
             if container is not None:
                 container.close()
             if self._error is not None and exc_type is None:
                 raise self._error
         except BaseException:
-            self._tmp.unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
             raise
         if exc_type is not None or self.n == 0:
-            self._tmp.unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
             return
-        with open(self._tmp, "rb+") as f:
+        with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
-        os.replace(self._tmp, self.path)
+        os.replace(tmp, self.path)
 
 
 def work_source(row: Mapping[str, Any]) -> tuple[Path, int, int]:

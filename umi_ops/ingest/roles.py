@@ -375,7 +375,7 @@ def content_features(
     paths = [path] if isinstance(path, (str, Path)) else list(path)
     for i, frame in enumerate(_decoded(paths)):
         n_decoded += 1
-        small = proxy.add(frame) if proxy is not None else None
+        small = proxy.add(frame, gray=i % step == 0) if proxy is not None else None
         if i % step:
             continue
         gray = small if small is not None else np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)

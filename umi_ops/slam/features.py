@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -21,7 +22,7 @@ from numpy.typing import NDArray
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.markers.detect import iter_gray_frames
 
-__all__ = ["Features", "SiftExtractor", "image_mask", "iter_frames", "learn_static_mask"]
+__all__ = ["Features", "SiftExtractor", "frame_stride", "image_mask", "iter_frames", "learn_static_mask"]
 
 U8 = NDArray[np.uint8]
 F32 = NDArray[np.float32]
@@ -84,10 +85,26 @@ def image_mask(intr: FisheyeIntrinsics, excluded: U8 | None = None, max_theta_de
 
 
 def iter_frames(path: Path | str, stride: int = 1) -> Iterator[tuple[int, U8]]:
-    """``(frame_idx, gray)`` of every ``stride``-th decoded frame of the video at ``path``."""
-    for k, gray in enumerate(iter_gray_frames(Path(path))):
-        if k % stride == 0:
-            yield k, gray
+    """``(frame_idx, gray)`` of every ``stride``-th decoded frame of the video at ``path`` (every frame is
+    decoded, only those are converted)."""
+    if stride == 1:
+        yield from enumerate(iter_gray_frames(Path(path)))
+        return
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        for k, frame in enumerate(container.decode(stream)):
+            if k % stride == 0:
+                yield k, np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
+
+
+def frame_stride(path: Path | str, max_fps: float) -> int:
+    """The stride that brings the video at ``path`` down to at most about ``max_fps`` frames a second
+    (1 for a 29.97 fps video and ``max_fps`` 30, 2 at 59.94 fps)."""
+    with av.open(str(path)) as container:
+        rate = container.streams.video[0].average_rate
+    fps = float(rate) if rate else 0.0
+    return max(1, round(fps / max_fps)) if fps > 0 and max_fps > 0 else 1
 
 
 def learn_static_mask(paths: list[Path], shape: tuple[int, int], every: int = 30, gap: int = 3,

@@ -33,7 +33,7 @@ U8 = NDArray[np.uint8]
 
 @dataclass(frozen=True)
 class LocalizeOptions:
-    refresh_every: int = 5
+    refresh_every: int = 10  # SIFT matches against the map every this many looked-at frames (1/3 s at 30 fps)
     min_tracked: int = 80  # fewer KLT-tracked points than this: refresh with SIFT now
     min_inliers: int = 25  # fewer inliers than this: no visual pose for the frame
     max_error_px: float = 2.5
@@ -45,10 +45,17 @@ class LocalizeOptions:
     near_keyframes: int = 6
     max_track_age: int = 12  # frames a KLT track may go without a descriptor match
     seed: int = 0
+    track_fps: float = 30.0  # the front end looks at about this many frames a second (every 2nd at 59.94 fps);
+    # the inertial smoother carries the pose across the frames between (0: every frame)
+
+    def stride(self, fps: float) -> int:
+        """Every how many frames of a ``fps`` video the front end looks at one (:attr:`track_fps`)."""
+        return max(1, round(fps / self.track_fps)) if fps > 0 and self.track_fps > 0 else 1
 
     def at_fps(self, fps: float) -> LocalizeOptions:
-        """The same options in time at another frame rate: the frame counts above are tuned at 29.97 fps, so a
-        59.94 fps video refreshes its SIFT matches every 10 frames (1/6 s) instead of every 5."""
+        """The same options in time at another frame rate of the frames looked at: the frame counts above are tuned
+        at 29.97 fps, so a 59.94 fps video looked at frame by frame (``track_fps`` 0) refreshes its SIFT matches
+        every 20 frames (1/3 s) instead of every 10."""
         k = max(1, round(fps / 29.97)) if fps > 0 else 1
         if k == 1:
             return self

@@ -38,7 +38,7 @@ from umi_ops.artifacts import make_temp_dir, temp_prefix
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import TagConfig
 from umi_ops.markers.detect import TagDetector
-from umi_ops.slam.features import Features, SiftExtractor, iter_frames
+from umi_ops.slam.features import Features, SiftExtractor, frame_stride, iter_frames
 
 __all__ = [
     "Keyframe", "MapOptions", "MappingError", "SceneMap", "build_map", "colmap_camera", "load_map", "save_map",
@@ -56,8 +56,9 @@ class MappingError(RuntimeError):
 
 @dataclass(frozen=True)
 class MapOptions:
-    keyframe_flow_px: float = 0.01  # new keyframe after this median flow (fraction of image width)
+    keyframe_flow_px: float = 0.02  # new keyframe after this median flow (fraction of image width)
     keyframe_min_tracked: float = 0.6  # ... or when fewer of the keyframe's corners are still tracked
+    select_fps: float = 30.0  # keyframes are chosen among frames at about this rate (every 2nd at 59.94 fps)
     max_keyframes: int = 240
     max_features: int = 2000
     sequential_overlap: int = 12
@@ -70,6 +71,10 @@ class MapOptions:
     ba_global_ratio: float = 1.1  # COLMAP's global bundle adjustment each time the model grows this much
     extension_keyframes: int = 12
     mapper: str = "global"  # COLMAP's global SfM (GLOMAP), or "incremental"
+    # Global SfM's refinement (GLOMAP's defaults: 3 rounds and a retriangulation): one round and none take it from
+    # 65 s to 39 s on the 144-keyframe HERO9 map, for 0.06 mm of localization error (README, "Real GoPro fidelity").
+    ba_iterations: int = 1
+    retriangulate: bool = False
 
 
 @dataclass
@@ -348,11 +353,13 @@ def build_map(
     detector = TagDetector(intr, tags)
     keyframes: list[Keyframe] = []
     for video_id, path in mapping_videos:
-        kfs = select_keyframes(iter_frames(path), extractor, detector, video_id, opts)
+        kfs = select_keyframes(iter_frames(path, frame_stride(path, opts.select_fps)), extractor, detector,
+                               video_id, opts)
         say(f"{video_id}: {len(kfs)} keyframes")
         keyframes.extend(kfs)
     for video_id, path in extension_videos:  # "map as initialization": demo views join the map
-        kfs = select_keyframes(iter_frames(path), extractor, detector, video_id, opts)
+        kfs = select_keyframes(iter_frames(path, frame_stride(path, opts.select_fps)), extractor, detector,
+                               video_id, opts)
         if len(kfs) > opts.extension_keyframes:
             kfs = [kfs[int(i * len(kfs) / opts.extension_keyframes)] for i in range(opts.extension_keyframes)]
         say(f"{video_id}: {len(kfs)} keyframes extend the map")
@@ -518,6 +525,8 @@ def _sfm(
         g.mapper.global_positioning.random_seed = opts.seed
         g.mapper.global_positioning.use_gpu = False
         g.mapper.retriangulation.random_seed = opts.seed
+        g.mapper.ba_num_iterations = opts.ba_iterations
+        g.mapper.skip_retriangulation = not opts.retriangulate
         ba = g.mapper.bundle_adjustment
         ba.refine_focal_length = False
         ba.refine_extra_params = False

@@ -9,7 +9,8 @@ graph is solved again.
 
 States (docs/DESIGN.md section 5, ``trajectories.state``):
 
-- ``tracked``: the frame has an accepted visual pose;
+- ``tracked``: the frame has an accepted visual pose, or lies between two frames that do and that the front
+  end looked at one after the other (at 59.94 fps it looks at every other frame, see ``LocalizeOptions.track_fps``);
 - ``inertial``: no visual pose, but the frame lies in a gap between tracked frames of at most
   ``max_bridge_s`` seconds, or within ``max_edge_s`` of the first/last tracked frame (the IMU
   carries the pose there);
@@ -69,8 +70,12 @@ class SmoothResult:
     accel_bias: FloatArray
 
 
-def frame_states(t_s: FloatArray, tracked: NDArray[np.bool_], max_bridge_s: float, max_edge_s: float) -> list[str]:
-    """``tracked`` / ``inertial`` / ``lost`` per frame from which frames have visual poses."""
+def frame_states(t_s: FloatArray, tracked: NDArray[np.bool_], max_bridge_s: float, max_edge_s: float,
+                 looked_at: NDArray[np.bool_] | None = None) -> list[str]:
+    """``tracked`` / ``inertial`` / ``lost`` per frame from which frames have visual poses.
+
+    ``looked_at``: the frames the visual front end was given (None: all). A frame it was not given (at high frame
+    rates it looks at every k-th) is ``tracked`` when the looked-at frames just before and after it both are."""
     n = len(t_s)
     out = ["lost"] * n
     idx = np.flatnonzero(tracked)
@@ -88,6 +93,12 @@ def frame_states(t_s: FloatArray, tracked: NDArray[np.bool_], max_bridge_s: floa
     for k in range(idx[-1] + 1, n):
         if t_s[k] - t_s[idx[-1]] <= max_edge_s:
             out[k] = "inertial"
+    if looked_at is not None:
+        seen = np.flatnonzero(looked_at)
+        for a, b in pairwise(seen.tolist()):
+            if tracked[a] and tracked[b]:
+                for k in range(a + 1, b):
+                    out[k] = "tracked"
     return out
 
 
@@ -131,11 +142,13 @@ def smooth_video(
     gyro: FloatArray,
     gravity_world: FloatArray,
     opts: SmoothOptions | None = None,
+    looked_at: NDArray[np.bool_] | None = None,
 ) -> SmoothResult:
     """Smoothed camera poses at the frame times ``t_ns`` (camera clock, int ns).
 
     ``visual``: per frame a 4x4 ``T_world_cam`` or None. ``imu_t_ns`` (M,), ``accel`` (M,3) m/s²,
-    ``gyro`` (M,3) rad/s in the camera frame, on the same clock."""
+    ``gyro`` (M,3) rad/s in the camera frame, on the same clock. ``looked_at``: the frames the visual front end
+    was given (None: all; see :func:`frame_states`): the IMU carries the pose across the others."""
     opts = opts or SmoothOptions()
     n = len(t_ns)
     if len(visual) != n:
@@ -203,7 +216,7 @@ def smooth_video(
             break
         used[bad] = False
     assert result is not None
-    states = frame_states(t, used, opts.max_bridge_s, opts.max_edge_s)
+    states = frame_states(t, used, opts.max_bridge_s, opts.max_edge_s, looked_at)
     T = np.array([result.atPose3(X(k)).matrix() for k in range(n)])
     T[np.array([s == "lost" for s in states])] = np.nan
     mid = result.atConstantBias(B(n // 2))

@@ -296,13 +296,28 @@ class _VideoJob:
     gyro: FloatArray
     csv_path: str
     readout_s: float = 0.0  # rolling shutter (videos.readout_ms); 0: a global shutter
+    fps: float = 0.0  # videos.fps (0: unknown, every frame is looked at)
+
+
+_MAPS: dict[str, tuple[int, SceneMap, MapIndex]] = {}
+
+
+def _map_and_index(map_dir: str) -> tuple[SceneMap, MapIndex]:
+    """The map at ``map_dir`` and its index, loaded once per worker process (a few seconds each) while the map's
+    files stay the same."""
+    stamp = (Path(map_dir) / "map.json").stat().st_mtime_ns
+    hit = _MAPS.get(map_dir)
+    if hit is None or hit[0] != stamp:
+        sm = load_map(Path(map_dir))
+        _MAPS.clear()
+        _MAPS[map_dir] = hit = (stamp, sm, MapIndex(sm))
+    return hit[1], hit[2]
 
 
 def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8] | None,
                   cfg: SlamConfig) -> tuple[pa.Table, dict[str, object]]:
     cv2.setNumThreads(1)
-    sm = load_map(Path(map_dir))
-    index = MapIndex(sm)
+    sm, index = _map_and_index(map_dir)
     extractor = SiftExtractor(image_mask(sm.intrinsics, mask_excluded), max_features=cfg.mapping.max_features)
     n = len(job.t_ns)
     correct = None
@@ -316,15 +331,23 @@ def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8]
             return np.array([np.interp(frame_t[k], gyro_t, job.gyro[:, i]) for i in range(3)])
 
         correct = rolling_shutter_correction(sm.intrinsics, job.readout_s, omega_at)
-    fps = (len(job.t_ns) - 1) / ((job.t_ns[-1] - job.t_ns[0]) / 1e9) if len(job.t_ns) > 1 and job.t_ns[-1] > job.t_ns[0] else 0.0
-    found = localize_frames(iter_frames(job.path), sm, index, extractor, cfg.localize.at_fps(fps), correct=correct)
+    stride = cfg.localize.stride(job.fps)
+    found = localize_frames(iter_frames(job.path, stride), sm, index, extractor, cfg.localize.at_fps(job.fps / stride),
+                            correct=correct)
     reason = None
-    vis: list[VisualPose | None] = list(found[:n])
-    if len(found) != n:
-        reason = f"decoded {len(found)} frames, the frames table has {n}"
-        vis += [None] * (n - len(vis))
+    vis: list[VisualPose | None] = [None] * n
+    for v in found:
+        if v.frame_idx < n:
+            vis[v.frame_idx] = v
+    looked_at = np.zeros(n, dtype=bool)
+    looked_at[::stride] = True
+    expected = int(looked_at.sum())
+    if len(found) != expected:
+        decoded = found[-1].frame_idx + 1 if found else 0
+        reason = f"decoded {decoded} frames, the frames table has {n}"
     visual = [v.T_world_cam if v is not None else None for v in vis]
-    res = smooth_video(job.t_ns, visual, job.imu_t_ns, job.accel, job.gyro, sm.gravity_world, cfg.smooth)
+    res = smooth_video(job.t_ns, visual, job.imu_t_ns, job.accel, job.gyro, sm.gravity_world, cfg.smooth,
+                       looked_at=looked_at if stride > 1 else None)
     T_cam = res.T_world_cam
     T_tcp = T_cam @ cfg.gripper.T_cam_tcp
     cols: dict[str, object] = {
@@ -399,7 +422,7 @@ def localize_scene(
             None if r["gripper_id"] is None else int(r["gripper_id"]),
             fr.column("t_ns").to_numpy().astype(np.int64), t_imu, acc, gyr,
             str(Path(csv_dir) / f"{Path(r['file_name']).stem}_camera_trajectory.csv"),
-            float(r.get("readout_ms") or 0.0) / 1e3,
+            float(r.get("readout_ms") or 0.0) / 1e3, float(r.get("fps") or 0.0),
         ))
     tables: list[pa.Table] = []
     rows: list[dict[str, object]] = []
