@@ -10,7 +10,8 @@ Synthesizes (unless ``--reuse`` finds it in ``--root``) a ``cup_arrangement`` se
 gripper calibration and ``--demos`` demonstrations. Then, in one run on this machine:
 
 1. the **decode floor**: one PyAV decode pass over every video of the scene (frames decoded and
-   dropped, the decoder's own threads), the least any pipeline that looks at every frame pays;
+   dropped, the decoder's own threads), the least any pipeline that looks at every frame pays; measured
+   before and after the chain and averaged (this shared machine's speed drifts by tens of percent);
 2. the **chain**: ``umi run SCENE`` (the Dagster ``scene_job``, ingest through episodes, then the
    catalog) in a fresh data root holding only this scene, its wall time, and its peak memory (the
    resident memory of the process and all its children together, sampled every 0.2 s).
@@ -50,6 +51,23 @@ def decode_floor(videos: list[Path]) -> tuple[float, int]:
             for _ in c.decode(s):
                 n += 1
     return time.perf_counter() - t, n
+
+
+def cpu_times() -> list[int]:
+    """The machine's CPU time counters (``/proc/stat``'s first line, jiffies); empty where there is none."""
+    try:
+        return [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return []
+
+
+def steal_fraction(before: list[int], after: list[int]) -> float:
+    """Share of the CPU time between two :func:`cpu_times` that the hypervisor gave to other machines (the
+    8th counter): how much a shared virtual machine's timings are disturbed."""
+    if len(before) < 8 or len(after) < 8:
+        return float("nan")
+    d = [b - a for a, b in zip(before, after, strict=False)]
+    return d[7] / max(sum(d[:8]), 1)
 
 
 class PeakMemory:
@@ -119,8 +137,9 @@ def main() -> int:
     size = sum(p.stat().st_size for p in videos)
     print(f"scene {args.scene}: {len(videos)} videos, {mode}, {size / 1e9:.2f} GB")
 
-    floor_s, n_frames = decode_floor(videos)
-    print(f"decode floor: {floor_s:.1f} s for {n_frames} frames ({n_frames / floor_s:.1f} frames/s)")
+    floor_before, n_frames = decode_floor(videos)
+    print(f"decode floor (before the chain): {floor_before:.1f} s for {n_frames} frames "
+          f"({n_frames / floor_before:.1f} frames/s)")
 
     # The chain in a fresh data root holding only this scene (a link to its folder: raw inputs untouched).
     run_root = Path(tempfile.mkdtemp(prefix="umi_fidelity_run_", dir=root))
@@ -130,6 +149,7 @@ def main() -> int:
     if args.work_width:
         env["UMI_WORK_WIDTH"] = str(args.work_width)
     umi = Path(sys.executable).with_name("umi")
+    cpu_before = cpu_times()
     t = time.perf_counter()
     proc = subprocess.Popen([str(umi), "run", args.scene, "--data-root", str(run_root)], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -144,7 +164,12 @@ def main() -> int:
     print("stage seconds (Dagster step statistics):")
     for step, sec in step_seconds(run_root):
         print(f"  {step:<28} {sec:7.1f} s")
-    print(f"chain (umi run, ingest through episodes and the catalog): {chain_s:.1f} s")
+    steal = steal_fraction(cpu_before, cpu_times())
+    floor_after, _ = decode_floor(videos)
+    floor_s = (floor_before + floor_after) / 2
+    print(f"decode floor (after the chain): {floor_after:.1f} s; mean {floor_s:.1f} s")
+    print(f"chain (umi run, ingest through episodes and the catalog): {chain_s:.1f} s "
+          f"(CPU time stolen by the host meanwhile: {steal:.0%})")
     print(f"chain / decode floor: {chain_s / floor_s:.2f} (target <= 2.0)")
     print(f"peak memory (process tree, resident): {peak / 2**30:.2f} GiB (target <= 4 GB = {4e9 / 2**30:.2f} GiB)")
     shutil.rmtree(run_root / "dagster_home", ignore_errors=True)

@@ -31,12 +31,13 @@ from types import TracebackType
 from typing import Any, Self
 
 import av
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from umi_ops.artifacts import sweep_dead_temps, temp_prefix
 
-__all__ = ["PROXY_CRF", "PROXY_PRESET", "WORK_WIDTH", "ProxyWriter", "needs_proxy", "work_size", "work_source"]
+__all__ = ["PROXY_CRF", "PROXY_PRESET", "WORK_WIDTH", "ProxyWriter", "needs_proxy", "shrink", "work_size", "work_source"]
 
 #: Width of the working resolution (pixels); the height keeps the recording's aspect ratio. The environment
 #: variable ``UMI_WORK_WIDTH`` sets another (``benchmarks/fidelity_speed.py --work-width`` measures them).
@@ -81,8 +82,13 @@ class ProxyWriter:
         self._queue: queue.Queue[av.VideoFrame | None] = queue.Queue(maxsize=16)
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
+        self._cv_threads = 0
 
     def __enter__(self) -> Self:
+        # OpenCV's own threads only spin beside the decoder's on the resize (14.9 ms of CPU a 2.7K frame with two,
+        # 5.6 ms with one): one while the proxy is written, the caller's setting back after.
+        self._cv_threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         sweep_dead_temps(self.path.parent)
         fd, tmp = tempfile.mkstemp(prefix=temp_prefix(self.path.name), suffix=".partial", dir=self.path.parent)
@@ -114,7 +120,7 @@ class ProxyWriter:
     def add(self, frame: av.VideoFrame, gray: bool = True) -> NDArray[np.uint8] | None:
         """Encode one frame; return its working-resolution gray image (H, W) uint8 (None when not ``gray``)."""
         assert self._container is not None and self._stream is not None, "use ProxyWriter as a context manager"
-        small = frame.reformat(width=self.width, height=self.height, format="yuv420p", interpolation="AREA")
+        small = shrink(frame, self.width, self.height)
         small.pts = self.n
         small.time_base = 1 / self.fps
         image = np.asarray(small.to_ndarray(format="gray"), dtype=np.uint8) if gray else None
@@ -133,6 +139,7 @@ class ProxyWriter:
         tmp = self._tmp
         if tmp is None:  # never entered
             return
+        cv2.setNumThreads(self._cv_threads)
         try:
             if container is not None:
                 container.close()
@@ -147,6 +154,29 @@ class ProxyWriter:
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
+
+
+def _shrink_plane(a: NDArray[np.uint8], width: int, height: int) -> NDArray[np.uint8]:
+    while a.shape[1] >= 2 * width:
+        a = np.asarray(cv2.pyrDown(a), dtype=np.uint8)
+    return np.asarray(cv2.resize(a, (width, height), interpolation=cv2.INTER_AREA), dtype=np.uint8)
+
+
+def shrink(frame: av.VideoFrame, width: int, height: int) -> av.VideoFrame:
+    """``frame`` resized to ``width`` x ``height`` (even) as a ``yuv420p`` frame, anti-aliased.
+
+    A 4:2:0 frame at least twice the size is halved plane by plane with Gaussian pyramid steps (OpenCV
+    ``pyrDown``) and then area-resampled to the size: 5.6 ms of CPU a 2.7K frame against 9.1 ms for FFmpeg's area
+    scaler, which any other frame goes through. Full-range (``yuvj420p``, a real GoPro's) frames are turned to
+    the video range after the resize, at the small size."""
+    fmt = frame.format.name
+    if fmt not in ("yuv420p", "yuvj420p") or frame.width < 2 * width or width % 2 or height % 2:
+        return frame.reformat(width=width, height=height, format="yuv420p", interpolation="AREA")
+    planes = [np.frombuffer(memoryview(p), np.uint8).reshape(-1, p.line_size)[: p.height, : p.width] for p in frame.planes]
+    y = _shrink_plane(planes[0], width, height)
+    u, v = (_shrink_plane(c, width // 2, height // 2).reshape(-1, width) for c in planes[1:])
+    small = av.VideoFrame.from_ndarray(np.concatenate([y, u, v]), format=fmt)
+    return small if fmt == "yuv420p" else small.reformat(format="yuv420p")
 
 
 def work_source(row: Mapping[str, Any]) -> tuple[Path, int, int]:

@@ -2,9 +2,10 @@
 
 What the Dagster assets ``tag_detections`` and ``gripper_calibration`` call (one function
 each). Videos are processed in parallel (one process per video, ``workers`` at a time).
-The mapping video is read with a stride of :data:`MAPPING_STRIDE` frames (its tags only
-serve the map's scale and the gravity check, which need no 30 detections a second); every
-other video at every frame.
+Tags are searched for at about :data:`TAG_FPS` frames a second (:func:`tag_stride`): every frame of a
+29.97 fps video, every other frame at 59.94 fps (the widths of the frames between are interpolated in time,
+``width_state`` ``interpolated``); the mapping video at :data:`MAPPING_TAG_FPS` (its tags only serve the map's
+scale and the gravity check).
 """
 
 from __future__ import annotations
@@ -32,7 +33,16 @@ from umi_ops.markers.width import (
     widths_for_video,
 )
 
-MAPPING_STRIDE = 3
+#: Frames a second searched for tags in a demo or calibration video (every other frame of a 59.94 fps video).
+TAG_FPS = 30.0
+#: ... in a mapping video (every 3rd frame at 29.97 fps).
+MAPPING_TAG_FPS = 10.0
+
+
+def tag_stride(fps: float | None, role: str | None) -> int:
+    """Every how many frames tags are searched for in a video of ``fps`` and ``role``."""
+    rate = MAPPING_TAG_FPS if role == "mapping" else TAG_FPS
+    return max(1, round((fps or 29.97) / rate))
 USABLE = ("ok", "rejected")  # rejected videos (e.g. an unpaired bimanual demo) still get tags
 
 
@@ -77,7 +87,7 @@ def detect_scene(
     for r in rows:
         path, w, h = work_source(r)
         intr, _ = scene_intrinsics(scene_dir, w, h, intrinsics)
-        stride = MAPPING_STRIDE if r["role"] == "mapping" else 1
+        stride = tag_stride(r["fps"], r["role"])
         jobs.append((str(path), str(r["video_id"]), intr, tags, stride))
     tables: list[pa.Table] = []
     if workers <= 1 or len(jobs) <= 1:
