@@ -1,8 +1,9 @@
-"""The proxy's resize: the picture FFmpeg's area scaler gives, anti-aliased, whatever the source's range."""
+"""The proxy's resize: anti-aliased, in the video range whatever the source's range."""
 
 from __future__ import annotations
 
 import av
+import cv2
 import numpy as np
 
 from umi_ops.ingest.proxy import shrink, work_size
@@ -17,15 +18,15 @@ def _gray(f: av.VideoFrame) -> np.ndarray:
     return f.to_ndarray(format="gray").astype(float)
 
 
-def test_shrink_gives_the_area_scalers_picture_in_the_video_range() -> None:
+def test_shrink_keeps_the_picture_in_the_video_range() -> None:
     yy, xx = np.mgrid[0:960, 0:1280]
     smooth = 40 + 150 * np.exp(-((xx - 500) ** 2 + (yy - 400) ** 2) / 2e4) + xx / 32  # a blob on a ramp
     src = _frame(smooth)
     w, h = work_size(src.width, src.height, 320)
     small = shrink(src, w, h)
     assert (small.width, small.height, small.format.name) == (320, 240, "yuv420p")
-    ref = _gray(src.reformat(width=w, height=h, format="yuv420p", interpolation="AREA"))
-    assert np.abs(_gray(small) - ref).mean() < 1.0
+    ref = cv2.resize(smooth, (w, h), interpolation=cv2.INTER_AREA)
+    assert np.abs(_gray(small) - ref).mean() < 1.5  # the picture, through YUV and back
     # a full-range source (a real GoPro's yuvj420p) gives the same picture, in the video range
     full = shrink(_frame(smooth, "yuvj420p"), w, h)
     assert full.format.name == "yuv420p"

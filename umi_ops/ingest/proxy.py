@@ -31,7 +31,6 @@ from types import TracebackType
 from typing import Any, Self
 
 import av
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -82,13 +81,8 @@ class ProxyWriter:
         self._queue: queue.Queue[av.VideoFrame | None] = queue.Queue(maxsize=16)
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
-        self._cv_threads = 0
 
     def __enter__(self) -> Self:
-        # OpenCV's own threads only spin beside the decoder's on the resize (14.9 ms of CPU a 2.7K frame with two,
-        # 5.6 ms with one): one while the proxy is written, the caller's setting back after.
-        self._cv_threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         sweep_dead_temps(self.path.parent)
         fd, tmp = tempfile.mkstemp(prefix=temp_prefix(self.path.name), suffix=".partial", dir=self.path.parent)
@@ -139,7 +133,6 @@ class ProxyWriter:
         tmp = self._tmp
         if tmp is None:  # never entered
             return
-        cv2.setNumThreads(self._cv_threads)
         try:
             if container is not None:
                 container.close()
@@ -156,27 +149,12 @@ class ProxyWriter:
         os.replace(tmp, self.path)
 
 
-def _shrink_plane(a: NDArray[np.uint8], width: int, height: int) -> NDArray[np.uint8]:
-    while a.shape[1] >= 2 * width:
-        a = np.asarray(cv2.pyrDown(a), dtype=np.uint8)
-    return np.asarray(cv2.resize(a, (width, height), interpolation=cv2.INTER_AREA), dtype=np.uint8)
-
-
 def shrink(frame: av.VideoFrame, width: int, height: int) -> av.VideoFrame:
-    """``frame`` resized to ``width`` x ``height`` (even) as a ``yuv420p`` frame, anti-aliased.
-
-    A 4:2:0 frame at least twice the size is halved plane by plane with Gaussian pyramid steps (OpenCV
-    ``pyrDown``) and then area-resampled to the size: 5.6 ms of CPU a 2.7K frame against 9.1 ms for FFmpeg's area
-    scaler, which any other frame goes through. Full-range (``yuvj420p``, a real GoPro's) frames are turned to
-    the video range after the resize, at the small size."""
-    fmt = frame.format.name
-    if fmt not in ("yuv420p", "yuvj420p") or frame.width < 2 * width or width % 2 or height % 2:
-        return frame.reformat(width=width, height=height, format="yuv420p", interpolation="AREA")
-    planes = [np.frombuffer(memoryview(p), np.uint8).reshape(-1, p.line_size)[: p.height, : p.width] for p in frame.planes]
-    y = _shrink_plane(planes[0], width, height)
-    u, v = (_shrink_plane(c, width // 2, height // 2).reshape(-1, width) for c in planes[1:])
-    small = av.VideoFrame.from_ndarray(np.concatenate([y, u, v]), format=fmt)
-    return small if fmt == "yuv420p" else small.reformat(format="yuv420p")
+    """``frame`` resized to ``width`` x ``height`` as a ``yuv420p`` frame by FFmpeg's area scaler (anti-aliased;
+    a full-range ``yuvj420p`` frame, a real GoPro's, is turned to the video range). Measured against Gaussian
+    pyramid halvings in OpenCV: the same CPU time (3.4 ms a 2.7K frame), and the pyramid's softer picture cost
+    0.3 mm / 0.07 deg of SLAM error on the HERO9 session (README, "Real GoPro fidelity")."""
+    return frame.reformat(width=width, height=height, format="yuv420p", interpolation="AREA")
 
 
 def work_source(row: Mapping[str, Any]) -> tuple[Path, int, int]:
