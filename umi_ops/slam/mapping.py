@@ -71,10 +71,11 @@ class MapOptions:
     ba_global_ratio: float = 1.1  # COLMAP's global bundle adjustment each time the model grows this much
     extension_keyframes: int = 12
     mapper: str = "global"  # COLMAP's global SfM (GLOMAP), or "incremental"
-    # Global SfM's refinement (GLOMAP's defaults: 3 rounds and a retriangulation): one round and none take it from
-    # 65 s to 39 s on the 144-keyframe HERO9 map, for 0.06 mm of localization error (README, "Real GoPro fidelity").
+    # Global SfM's refinement (GLOMAP's defaults: 3 bundle adjustment rounds, then a retriangulation): one round
+    # saves about 13 s of 65 on the HERO9 map; the default session's error goes from 1.04 to 1.11 mm. Without the
+    # retriangulation it would be 1.75 mm (2.11 with one round): it stays.
     ba_iterations: int = 1
-    retriangulate: bool = False
+    retriangulate: bool = True
 
 
 @dataclass
