@@ -6,7 +6,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["golden_section"]
+__all__ = ["golden_section", "rate_stride"]
+
+
+def rate_stride(fps: float, rate: float) -> int:
+    """Every how many frames of a ``fps`` video one is taken to look at about ``rate`` frames a second (1 for
+    29.97 fps at 30, 2 for 59.94 fps); 1 when either is unknown (0)."""
+    return max(1, round(fps / rate)) if fps > 0 and rate > 0 else 1
 
 
 def golden_section(fun: Callable[[float], float], lo: float, hi: float, iters: int | None = None,

@@ -177,13 +177,15 @@ def detect_frame(gray: NDArray[np.uint8], intr: FisheyeIntrinsics, tags: TagConf
     return TagDetector(intr, tags).detect(gray)
 
 
-def iter_gray_frames(path: Path) -> Iterator[NDArray[np.uint8]]:
-    """Decoded grayscale frames (H, W) of a video's first video stream, one at a time."""
+def iter_gray_frames(path: Path, stride: int = 1) -> Iterator[NDArray[np.uint8]]:
+    """Decoded grayscale frames (H, W) of a video's first video stream, one at a time: frames 0, ``stride``,
+    2 ``stride``, ... (every frame is decoded, only those are converted)."""
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
-        for frame in container.decode(stream):
-            yield np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
+        for k, frame in enumerate(container.decode(stream)):
+            if k % stride == 0:
+                yield np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
 
 
 def detections_table(video_id: str, rows: list[tuple[int, TagDetection]]) -> pa.Table:
@@ -215,7 +217,7 @@ def detect_video(
 ) -> pa.Table:
     """Tags of every ``stride``-th frame of the video at ``path`` (:data:`TAG_DETECTIONS_SCHEMA`).
 
-    ``video_id`` defaults to the file stem. ``progress(frame_idx)`` is called after each decoded
+    ``video_id`` defaults to the file stem. ``progress(frame_idx)`` is called after each searched
     frame. The frames must have the intrinsics' resolution (the intrinsics of another
     resolution are rescaled with :meth:`FisheyeIntrinsics.scaled`)."""
     if stride < 1:
@@ -224,13 +226,13 @@ def detect_video(
     vid = video_id if video_id is not None else p.stem
     detector: TagDetector | None = None
     rows: list[tuple[int, TagDetection]] = []
-    for k, gray in enumerate(iter_gray_frames(p)):
-        if k % stride == 0:
-            if detector is None:
-                h, w = gray.shape
-                cam = intr if (intr.width, intr.height) == (w, h) else intr.scaled(w, h)
-                detector = TagDetector(cam, tags)
-            rows.extend((k, d) for d in detector.detect(gray))
+    for i, gray in enumerate(iter_gray_frames(p, stride)):
+        k = i * stride
+        if detector is None:
+            h, w = gray.shape
+            cam = intr if (intr.width, intr.height) == (w, h) else intr.scaled(w, h)
+            detector = TagDetector(cam, tags)
+        rows.extend((k, d) for d in detector.detect(gray))
         if progress is not None:
             progress(k)
     return detections_table(vid, rows)

@@ -32,6 +32,7 @@ from umi_ops.markers.width import (
     gripper_calibrations_table,
     widths_for_video,
 )
+from umi_ops.numeric import rate_stride
 
 #: Frames a second searched for tags in a demo or calibration video (every other frame of a 59.94 fps video).
 TAG_FPS = 30.0
@@ -42,7 +43,7 @@ MAPPING_TAG_FPS = 10.0
 def tag_stride(fps: float | None, role: str | None) -> int:
     """Every how many frames tags are searched for in a video of ``fps`` and ``role``."""
     rate = MAPPING_TAG_FPS if role == "mapping" else TAG_FPS
-    return max(1, round((fps or 29.97) / rate))
+    return rate_stride(fps or 29.97, rate)
 USABLE = ("ok", "rejected")  # rejected videos (e.g. an unpaired bimanual demo) still get tags
 
 

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.markers.detect import iter_gray_frames
+from umi_ops.numeric import rate_stride
 
 __all__ = ["Features", "SiftExtractor", "frame_stride", "image_mask", "iter_frames", "learn_static_mask"]
 
@@ -85,17 +86,9 @@ def image_mask(intr: FisheyeIntrinsics, excluded: U8 | None = None, max_theta_de
 
 
 def iter_frames(path: Path | str, stride: int = 1) -> Iterator[tuple[int, U8]]:
-    """``(frame_idx, gray)`` of every ``stride``-th decoded frame of the video at ``path`` (every frame is
-    decoded, only those are converted)."""
-    if stride == 1:
-        yield from enumerate(iter_gray_frames(Path(path)))
-        return
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        for k, frame in enumerate(container.decode(stream)):
-            if k % stride == 0:
-                yield k, np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
+    """``(frame_idx, gray)`` of every ``stride``-th decoded frame of the video at ``path``."""
+    for i, gray in enumerate(iter_gray_frames(Path(path), stride)):
+        yield i * stride, gray
 
 
 def frame_stride(path: Path | str, max_fps: float) -> int:
@@ -103,8 +96,7 @@ def frame_stride(path: Path | str, max_fps: float) -> int:
     (1 for a 29.97 fps video and ``max_fps`` 30, 2 at 59.94 fps)."""
     with av.open(str(path)) as container:
         rate = container.streams.video[0].average_rate
-    fps = float(rate) if rate else 0.0
-    return max(1, round(fps / max_fps)) if fps > 0 and max_fps > 0 else 1
+    return rate_stride(float(rate) if rate else 0.0, max_fps)
 
 
 def learn_static_mask(paths: list[Path], shape: tuple[int, int], every: int = 30, gap: int = 3,

@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from umi_ops import se3
 from umi_ops.camera.fisheye import FisheyeIntrinsics
+from umi_ops.numeric import rate_stride
 from umi_ops.slam.features import Features, SiftExtractor
 from umi_ops.slam.mapping import SceneMap, colmap_camera
 
@@ -50,13 +51,13 @@ class LocalizeOptions:
 
     def stride(self, fps: float) -> int:
         """Every how many frames of a ``fps`` video the front end looks at one (:attr:`track_fps`)."""
-        return max(1, round(fps / self.track_fps)) if fps > 0 and self.track_fps > 0 else 1
+        return rate_stride(fps, self.track_fps)
 
     def at_fps(self, fps: float) -> LocalizeOptions:
         """The same options in time at another frame rate of the frames looked at: the frame counts above are tuned
         at 29.97 fps, so a 59.94 fps video looked at frame by frame (``track_fps`` 0) refreshes its SIFT matches
         every 20 frames (1/3 s) instead of every 10."""
-        k = max(1, round(fps / 29.97)) if fps > 0 else 1
+        k = rate_stride(fps, 29.97)
         if k == 1:
             return self
         return replace(self, refresh_every=self.refresh_every * k, relocalize_every=self.relocalize_every * k,
