@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from fractions import Fraction
 from pathlib import Path
+from types import SimpleNamespace
 
 import av
 import numpy as np
@@ -11,7 +12,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from umi_ops import se3
+from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.slam.features import frame_stride, iter_frames
+from umi_ops.slam.localize import LocalizeOptions, _Solver
 from umi_ops.slam.smoother import frame_states, smooth_video
 from umi_ops.slam.stage import umi_camera_trajectory_csv
 
@@ -172,3 +175,38 @@ def test_calibrated_imu_rotation_replaces_the_model_mapping(tmp_path) -> None:
     assert got is not None
     R_fix, offset_ns, _ = got
     assert np.allclose(R_fix, tilt) and offset_ns == 5_000_000
+
+
+def _pnp_scene(n: int = 120) -> tuple[FisheyeIntrinsics, np.ndarray, np.ndarray, np.ndarray]:
+    """A camera pose, world points in front of it and their pixels (a 640x480 fisheye)."""
+    intr = FisheyeIntrinsics(640, 480, 250.0, 250.0, 319.5, 239.5, (0.02, -0.01, 0.0, 0.0), 29.97)
+    rng = np.random.default_rng(3)
+    T_wc = se3.make_T(Rotation.from_euler("xyz", [0.3, -0.2, 0.1]), np.array([0.1, -0.05, 0.4]))
+    pc = np.column_stack([rng.uniform(-0.6, 0.6, n), rng.uniform(-0.45, 0.45, n), rng.uniform(0.4, 1.2, n)])
+    xy = intr.project(pc)
+    return intr, T_wc, se3.transform_points(T_wc, pc), xy
+
+
+def test_a_frame_that_only_follows_tracks_refines_the_predicted_pose() -> None:
+    intr, T_wc, X, xy = _pnp_scene()
+    solver = _Solver(SimpleNamespace(intrinsics=intr), LocalizeOptions())  # type: ignore[arg-type]
+    T_pred = T_wc @ se3.make_T(Rotation.from_rotvec([0.01, -0.015, 0.005]), np.array([0.008, -0.01, 0.006]))
+    sol = solver.follow(T_pred, xy, X, min_inliers=25, min_fraction=0.9)
+    assert sol is not None
+    T, inl = sol
+    assert inl.all()
+    assert np.linalg.norm(T[:3, 3] - T_wc[:3, 3]) < 1e-4
+    assert np.degrees(se3.rotation_angle(T[:3, :3], T_wc[:3, :3])) < 0.01
+
+
+def test_following_gives_way_to_ransac_when_too_many_tracks_went_astray() -> None:
+    intr, T_wc, X, xy = _pnp_scene()
+    bad = xy.copy()
+    bad[::3] += 25.0  # a third of the tracks jumped 35 px
+    solver = _Solver(SimpleNamespace(intrinsics=intr), LocalizeOptions())  # type: ignore[arg-type]
+    assert solver.follow(T_wc, bad, X, min_inliers=25, min_fraction=0.9) is None
+    solved = solver.solve(bad, X)
+    assert solved is not None
+    T, inl = solved
+    assert not inl[::3].any() and inl.sum() >= len(xy) - len(xy[::3])
+    assert np.linalg.norm(T[:3, 3] - T_wc[:3, 3]) < 1e-3

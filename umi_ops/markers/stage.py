@@ -84,6 +84,8 @@ def detect_scene(
     model from :func:`scene_intrinsics` (``intrinsics``: the scene's own calibration, if it has one)."""
     tags = tags or TagConfig()
     rows = [r for r in videos.to_pylist() if r["status"] in USABLE and r["n_frames"]]
+    # the longest videos first, so that no worker is left with a long one at the end (the table is sorted below)
+    rows.sort(key=lambda r: -int(r["n_frames"]))
     jobs = []
     for r in rows:
         path, w, h = work_source(r)

@@ -58,7 +58,12 @@ class SiftExtractor:
     def __init__(self, mask: U8 | None, max_features: int = 2000, contrast: float = 0.015) -> None:
         self.mask = mask
         self.max_features = max_features
+        self.contrast = contrast
         self._sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast)  # type: ignore[attr-defined]
+
+    def copy(self) -> SiftExtractor:
+        """An extractor with the same settings and its own OpenCV object (one per thread)."""
+        return SiftExtractor(self.mask, self.max_features, self.contrast)
 
     def __call__(self, gray: U8) -> Features:
         kps, desc = self._sift.detectAndCompute(gray, self.mask)

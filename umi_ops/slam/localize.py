@@ -46,6 +46,11 @@ class LocalizeOptions:
     near_keyframes: int = 6
     max_track_age: int = 12  # frames a KLT track may go without a descriptor match
     seed: int = 0
+    # A frame that only follows KLT tracks (no new descriptor matches) refines the predicted pose instead of running
+    # RANSAC when this share of its points stay within max_error_px (1: RANSAC on every frame)
+    follow_fraction: float = 0.9
+    klt_window: int = 15  # KLT window (px) and pyramid levels above the image
+    klt_levels: int = 3
     track_fps: float = 30.0  # the front end looks at about this many frames a second (every 2nd at 59.94 fps);
     # the inertial smoother carries the pose across the frames between (0: every frame)
 
@@ -148,6 +153,23 @@ class _Solver:
             return None
         T_cw = np.vstack([out["cam_from_world"].matrix(), [0, 0, 0, 1]])
         return se3.inv(T_cw), np.asarray(out["inlier_mask"], dtype=bool)
+
+    def follow(self, T_pred: FloatArray, xy: FloatArray, X: FloatArray, min_inliers: int,
+               min_fraction: float) -> tuple[FloatArray, NDArray[np.bool_]] | None:
+        """The pose refined from the predicted ``T_pred`` (robust loss, no RANSAC), when at least ``min_inliers`` and
+        ``min_fraction`` of the points reproject within ``max_error`` px; None: solve it with RANSAC instead."""
+        if len(xy) < max(min_inliers, 4):
+            return None
+        T_cw = se3.inv(T_pred)
+        start = pycolmap.Rigid3d(pycolmap.Rotation3d(T_cw[:3, :3]), T_cw[:3, 3])
+        out = pycolmap.refine_absolute_pose(start, xy + 0.5, X, np.ones(len(xy), dtype=bool), self.camera, self.ref)
+        if out is None:
+            return None
+        T = se3.inv(np.vstack([out["cam_from_world"].matrix(), [0, 0, 0, 1]]))
+        inl = self.reprojection(T, xy, X) < self.est.ransac.max_error
+        if inl.sum() < min_inliers or inl.mean() < min_fraction:
+            return None
+        return T, inl
 
     def reprojection(self, T_world_cam: FloatArray, xy: FloatArray, X: FloatArray) -> FloatArray:
         pc = se3.transform_points(se3.inv(T_world_cam), X)
@@ -284,8 +306,9 @@ def localize_frames(
         # 1. Follow last frame's inlier points.
         if prev is not None and len(t_xy):
             p0 = t_xy.astype(np.float32).reshape(-1, 1, 2)
-            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, winSize=(21, 21), maxLevel=3)
-            pb, stb, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, winSize=(21, 21), maxLevel=3)
+            win = (opts.klt_window, opts.klt_window)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, winSize=win, maxLevel=opts.klt_levels)
+            pb, stb, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1, None, winSize=win, maxLevel=opts.klt_levels)
             fb = np.linalg.norm(pb.reshape(-1, 2) - t_xy, axis=1)
             ok = (st.ravel() == 1) & (stb.ravel() == 1) & (fb < 0.5)
             t_xy, t_pid, t_age = p1.reshape(-1, 2)[ok].astype(np.float64), t_pid[ok], t_age[ok] + 1
@@ -329,7 +352,12 @@ def localize_frames(
             t_age = np.concatenate([np.zeros(len(pts), np.int64), t_age[fresh]])
         # 4. Pose.
         s_xy = correct(int(frame_idx), t_xy) if correct is not None else t_xy
-        sol = solver.solve(s_xy, index.points[t_pid]) if len(t_xy) >= opts.min_inliers else None
+        sol = None
+        if len(t_xy) >= opts.min_inliers:
+            if T_pred is not None and not relocalized and opts.follow_fraction < 1.0:
+                sol = solver.follow(T_pred, s_xy, index.points[t_pid], opts.min_inliers, opts.follow_fraction)
+            if sol is None:
+                sol = solver.solve(s_xy, index.points[t_pid])
         pose = None
         n_in, rms = 0, float("nan")
         if sol is not None:

@@ -22,7 +22,9 @@ import json
 import logging
 import shutil
 import tempfile
+import threading
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -67,6 +69,7 @@ class MapOptions:
     min_tag_views: int = 2
     seed: int = 0
     threads: int = 1  # SfM threads: with more, COLMAP's global SfM is not bit-for-bit repeatable
+    workers: int = 2  # videos (keyframe selection) and keyframes (features) handled side by side, in threads
     match_threads: int = 1  # with more, pairs reach the database in thread order and the SfM result varies
     ba_global_ratio: float = 1.1  # COLMAP's global bundle adjustment each time the model grows this much
     extension_keyframes: int = 12
@@ -76,6 +79,10 @@ class MapOptions:
     # retriangulation it would be 1.75 mm (2.11 with one round): it stays.
     ba_iterations: int = 1
     retriangulate: bool = True
+    # Global positioning on a subset of the tracks: the longest, until each keyframe has this many (GLOMAP's
+    # track_required_tracks_per_view; 0: every track). The retriangulation then rebuilds every point.
+    tracks_per_view: int = 200
+    ba_function_tolerance: float = 1e-4  # bundle adjustments stop at this relative decrease of the cost (Ceres: 1e-5)
 
 
 @dataclass
@@ -175,12 +182,22 @@ def select_keyframes(
     return out
 
 
-def describe_keyframes(keyframes: Sequence[Keyframe], extractor: SiftExtractor, detector: TagDetector) -> None:
-    """Fill in each keyframe's SIFT features and table tag corners (in place)."""
-    for kf in keyframes:
-        kf.features = extractor(kf.gray)
-        tags = [d for d in detector.detect(kf.gray) if d.tag_id == detector.tags.table_tag_id]
+def describe_keyframes(keyframes: Sequence[Keyframe], extractor: SiftExtractor, detector: TagDetector,
+                       workers: int = 1) -> None:
+    """Fill in each keyframe's SIFT features and table tag corners (in place), ``workers`` keyframes at a time (each
+    keyframe's result does not depend on the others)."""
+
+    local = threading.local()
+
+    def describe(kf: Keyframe) -> None:
+        if not hasattr(local, "sift"):  # OpenCV's detectors are not documented thread-safe: one each
+            local.sift, local.tags = extractor.copy(), TagDetector(detector.intr, detector.tags)
+        kf.features = local.sift(kf.gray)
+        tags = [d for d in local.tags.detect(kf.gray) if d.tag_id == detector.tags.table_tag_id]
         kf.tag_corners = tags[0].corners if tags else None
+
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as ex:
+        list(ex.map(describe, keyframes))
 
 
 def _retrieval_pairs(keyframes: list[Keyframe], k: int, min_gap: int) -> list[tuple[int, int]]:
@@ -353,14 +370,19 @@ def build_map(
     extractor = SiftExtractor(mask, max_features=opts.max_features)
     detector = TagDetector(intr, tags)
     keyframes: list[Keyframe] = []
-    for video_id, path in mapping_videos:
-        kfs = select_keyframes(iter_frames(path, frame_stride(path, opts.select_fps)), extractor, detector,
-                               video_id, opts)
+    def select(video: tuple[str, Path]) -> list[Keyframe]:
+        video_id, path = video
+        return select_keyframes(iter_frames(path, frame_stride(path, opts.select_fps)), extractor, detector,
+                                video_id, opts)
+
+    # Videos side by side (OpenCV and the decoder let go of Python's lock); each video's keyframes as alone.
+    with ThreadPoolExecutor(max_workers=max(1, opts.workers)) as ex:
+        selected = list(ex.map(select, [*mapping_videos, *extension_videos]))
+    for (video_id, _), kfs in zip(mapping_videos, selected, strict=False):
         say(f"{video_id}: {len(kfs)} keyframes")
         keyframes.extend(kfs)
-    for video_id, path in extension_videos:  # "map as initialization": demo views join the map
-        kfs = select_keyframes(iter_frames(path, frame_stride(path, opts.select_fps)), extractor, detector,
-                               video_id, opts)
+    for (video_id, _), kfs in zip(extension_videos, selected[len(mapping_videos):], strict=True):
+        # "map as initialization": demo views join the map
         if len(kfs) > opts.extension_keyframes:
             kfs = [kfs[int(i * len(kfs) / opts.extension_keyframes)] for i in range(opts.extension_keyframes)]
         say(f"{video_id}: {len(kfs)} keyframes extend the map")
@@ -370,7 +392,7 @@ def build_map(
         keyframes = [keyframes[int(i * step)] for i in range(opts.max_keyframes)]
     if len(keyframes) < 3:
         raise MappingError(f"only {len(keyframes)} keyframe(s) in the mapping video(s): the camera barely moved")
-    describe_keyframes(keyframes, extractor, detector)
+    describe_keyframes(keyframes, extractor, detector, workers=opts.workers)
     for i, kf in enumerate(keyframes):
         safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in kf.video_id)
         kf.name = f"kf{i:04d}_{safe}_{kf.frame_idx:06d}.png"
@@ -528,7 +550,10 @@ def _sfm(
         g.mapper.retriangulation.random_seed = opts.seed
         g.mapper.ba_num_iterations = opts.ba_iterations
         g.mapper.skip_retriangulation = not opts.retriangulate
+        if opts.tracks_per_view > 0:
+            g.mapper.track_required_tracks_per_view = opts.tracks_per_view
         ba = g.mapper.bundle_adjustment
+        ba.ceres.solver_options.function_tolerance = opts.ba_function_tolerance
         ba.refine_focal_length = False
         ba.refine_extra_params = False
         ba.refine_principal_point = False

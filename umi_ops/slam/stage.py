@@ -439,7 +439,9 @@ def localize_scene(
         results: dict[str, tuple[pa.Table, dict[str, object]]] = {}
         if cfg.workers > 1 and len(jobs) > 1:
             with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn")) as ex:
-                futs = {ex.submit(_localize_one, j, ms["map_dir"], excluded, cfg): j for j in jobs}
+                # longest first, so that no worker is left with a long video at the end while the others idle
+                futs = {ex.submit(_localize_one, j, ms["map_dir"], excluded, cfg): j
+                        for j in sorted(jobs, key=lambda j: -len(j.t_ns))}
                 for f, j in futs.items():
                     results[j.video_id] = _guarded(f.result, j)
                     if progress is not None:
