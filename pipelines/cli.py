@@ -30,6 +30,10 @@ def run(
                                                      "daemon if none runs), showing overall progress.")] = False,
     in_process: Annotated[bool, typer.Option("--in-process", help="With --all: run the scenes one after another "
                                                                   "in this process instead of the queue.")] = False,
+    executor: Annotated[str, typer.Option(
+        help="How a scene's stages run on this machine: in-process (one after another in this process), "
+             "multiprocess (each in its own process, independent ones side by side), or auto: multiprocess for "
+             "footage above the working resolution (real GoPro 2.7K), in-process for small footage.")] = "auto",
 ) -> None:
     """Materialize every per-scene asset of SCENE through Dagster, then rebuild the catalog; prints a line per
     stage and per video. --all puts one run per complete scene in the instance's queue (run in parallel by the
@@ -58,7 +62,7 @@ def run(
         raise typer.Exit(_run_queued(instance, scenes, r, wait))
     failed = 0
     for s in scenes:
-        failed += not _run_here(instance, s, r, verbose, scheduler)
+        failed += not _run_here(instance, s, r, verbose, scheduler, executor)
     raise typer.Exit(1 if failed else 0)
 
 
@@ -72,12 +76,17 @@ def _scene_summary(r: Path, scene: str, ok: bool, run_id: str, why: str = "") ->
         typer.echo(format_table(cols, rows))
 
 
-def _run_here(instance: "DagsterInstance", scene: str, r: Path, verbose: bool, scheduler: str | None) -> bool:
-    from pipelines.run import materialize_scene
+def _run_here(instance: "DagsterInstance", scene: str, r: Path, verbose: bool, scheduler: str | None,
+              executor: str = "auto") -> bool:
+    from pipelines.run import EXECUTORS, materialize_scene
+
+    if executor not in EXECUTORS:
+        typer.echo(f"error: --executor must be one of {', '.join(EXECUTORS)}, not {executor!r}", err=True)
+        raise typer.Exit(2)
 
     typer.echo(f"materializing {scene} ...", err=True)
     res = materialize_scene(scene, instance, say=lambda line: typer.echo(line, err=True), verbose=verbose, root=r,
-                            scheduler=scheduler)
+                            scheduler=scheduler, executor=executor)
     checks = f"; failed checks: {', '.join(res.failed_checks)}" if res.failed_checks else ""
     _scene_summary(r, scene, res.success, res.run_id + checks if res.success else res.run_id,
                    ", ".join(res.failed_steps) + checks)

@@ -13,6 +13,7 @@ from dagster import DagsterInstance
 from dagster._core.utils import make_new_run_id
 
 from pipelines.partitions import scenes_partitions
+from umi_ops.artifacts import data_root
 
 
 @dataclass
@@ -169,23 +170,64 @@ def watching(instance: DagsterInstance, run_id: str, label: str, say: Say | None
 DASK_JOB = "scene_job_dask"
 
 
+#: ``umi run --executor``: how a scene's steps run (:func:`resolve_executor`)
+EXECUTORS = ("auto", "in-process", "multiprocess")
+#: modules the multiprocess executor's fork server imports once, so that each step's process starts without them
+PRELOAD = ["pipelines.definitions", "umi_ops.ingest.videos", "umi_ops.markers.stage", "umi_ops.slam.stage",
+           "umi_ops.episodes.stage"]
+
+
+def resolve_executor(executor: str, scene_dir: Path) -> str:
+    """``in-process`` or ``multiprocess`` for ``executor`` (one of :data:`EXECUTORS`). ``auto``: ``multiprocess``
+    when a recording of the scene is above the working resolution (real GoPro footage, read through proxies):
+    then the stages' own work outweighs a process per step, and steps that do not need each other (the tag search
+    beside the map's single-threaded global SfM) share the cores. Small footage (the default virtual camera)
+    runs in this process, where a step costs no process start."""
+    if executor not in EXECUTORS:
+        raise ValueError(f"unknown executor {executor!r} (expected one of {', '.join(EXECUTORS)})")
+    if executor != "auto":
+        return executor
+    import av
+
+    from umi_ops.ingest.proxy import WORK_WIDTH
+
+    for p in sorted((scene_dir / "raw_videos").glob("*")):
+        if p.suffix.upper() != ".MP4":
+            continue
+        try:
+            with av.open(str(p)) as c:
+                if c.streams.video and int(c.streams.video[0].codec_context.width) > WORK_WIDTH:
+                    return "multiprocess"
+        except (av.error.FFmpegError, OSError, ValueError):
+            continue  # ingest says what is wrong with it
+    return "in-process"
+
+
 def _run_scene_job(scene: str, instance: DagsterInstance, run_config: dict[str, Any], run_id: str,
-                   scheduler: str | None) -> Any:
-    """``scene_job`` for ``scene``: in this process, or with ``scheduler`` (a Dask scheduler address) the same
-    assets as ``scene_job_dask``, each step a task on that cluster's workers (Dagster's Dask executor)."""
+                   scheduler: str | None, executor: str = "in-process") -> Any:
+    """``scene_job`` for ``scene``: in this process; with ``executor`` ``multiprocess`` each step in a process of
+    its own, as many at once as there are cores (Dagster's multiprocess executor, forked from a server that has
+    the stages imported); or with ``scheduler`` (a Dask scheduler address) the same assets as ``scene_job_dask``,
+    each step a task on that cluster's workers (Dagster's Dask executor)."""
     from pipelines.definitions import defs
 
-    if scheduler is None:
+    if scheduler is None and executor != "multiprocess":
         return defs.resolve_job_def("scene_job").execute_in_process(
             instance=instance, partition_key=scene, raise_on_error=False, run_id=run_id, run_config=run_config)
     from dagster import execute_job
     from dagster._core.definitions.reconstruct import ReconstructableRepository
 
-    job = ReconstructableRepository.for_module("pipelines.definitions", "defs").get_reconstructable_job(DASK_JOB)
+    repo = ReconstructableRepository.for_module("pipelines.definitions", "defs")
+    tags = {"dagster/partition": scene, REQUEST_TAG: run_id}
+    if scheduler is None:
+        cfg = {**run_config, "execution": {"config": {"multiprocess": {
+            "max_concurrent": os.cpu_count() or 1, "start_method": {"forkserver": {"preload_modules": PRELOAD}}}}}}
+        return execute_job(repo.get_reconstructable_job("scene_job"), instance, run_config=cfg, raise_on_error=False,
+                           tags=tags)
     # one process per stage on a worker: a Dask worker thread stands for one core of its machine
     cfg = {**with_stage_workers(run_config, 1), "execution": {"config": {"scheduler": scheduler}}}
-    return execute_job(job, instance, run_config=cfg, raise_on_error=False,
-                       tags={"dagster/partition": scene, REQUEST_TAG: run_id})
+    return execute_job(repo.get_reconstructable_job(DASK_JOB), instance, run_config=cfg, raise_on_error=False,
+                       tags=tags)
 
 
 #: a tag naming the run a caller asked for (Dagster's execute_job picks its own run id)
@@ -193,13 +235,14 @@ REQUEST_TAG = "umi/request"
 
 
 def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = None,
-                      verbose: bool = False, root: Path | None = None, scheduler: str | None = None) -> SceneRun:
+                      verbose: bool = False, root: Path | None = None, scheduler: str | None = None,
+                      executor: str = "auto") -> SceneRun:
     """Register ``scene`` as a partition if needed, run ``scene_job`` for it, then ``catalog_job``. ``say``
     gets a line per stage and per video as the run goes; Dagster's own log reaches the console only with
     ``verbose`` (it is always in the run's event log, in the UI). ``root``: the data root (None: ``$UMI_DATA``).
     ``scheduler``: a Dask scheduler address (``tcp://host:8786``) to run the scene's steps on its workers (every
-    worker must see the same data root and Dagster instance); None runs them in this process. The catalog is
-    rebuilt here either way (its DuckDB file has one writer)."""
+    worker must see the same data root and Dagster instance); None runs them on this machine, ``executor``
+    (:func:`resolve_executor`) says how. The catalog is rebuilt here either way (its DuckDB file has one writer)."""
 
     run_config = {**data_config(root), **({} if verbose else QUIET)}
 
@@ -209,7 +252,8 @@ def materialize_scene(scene: str, instance: DagsterInstance, say: Say | None = N
     run_id = make_new_run_id()
     t0 = time.perf_counter()
     with watching(instance, run_id, scene, say):
-        result = _run_scene_job(scene, instance, run_config, run_id, scheduler)
+        how = resolve_executor(executor, data_root(root) / "sessions" / scene) if scheduler is None else "dask"
+        result = _run_scene_job(scene, instance, run_config, run_id, scheduler, how)
     if say is not None:
         say(f"{scene} | scene_job {'done' if result.success else 'FAILED'} in {time.perf_counter() - t0:.0f} s")
     failed = [e.step_key or "?" for e in result.all_events if e.is_step_failure]

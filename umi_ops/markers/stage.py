@@ -11,6 +11,7 @@ scale and the gravity check).
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -71,6 +72,20 @@ def _detect_one(path: str, video_id: str, intr: FisheyeIntrinsics, tags: TagConf
     return detect_video(path, intr, tags, video_id=video_id, stride=stride)
 
 
+#: how much the tag search's worker processes yield the CPU (``os.nice``): the tag search is off the scene's
+#: critical path (ingest, map, localization, episodes), so where it runs beside the map (``umi run --executor
+#: multiprocess``) it takes the cores the map leaves idle (its single-threaded global SfM) instead of sharing them
+#: while the map uses both. Alone on the machine it runs at full speed all the same.
+WORKER_NICENESS = 10
+
+
+def _yield_cpu() -> None:
+    try:
+        os.nice(WORKER_NICENESS)
+    except OSError:  # not allowed here: run at the usual priority
+        pass
+
+
 def detect_scene(
     scene_dir: Path,
     videos: pa.Table,
@@ -99,7 +114,7 @@ def detect_scene(
             if progress:
                 progress(j[1], k + 1, len(jobs))
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_yield_cpu) as ex:
             futures = [ex.submit(_detect_one, *j) for j in jobs]
             for k, (j, f) in enumerate(zip(jobs, futures, strict=True)):
                 tables.append(f.result())
