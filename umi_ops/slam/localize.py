@@ -1,8 +1,10 @@
 """Visual localization of a video in a scene map: a tracking front end against fixed map points.
 
 Per frame, the map points seen in the previous frame are followed with pyramidal KLT
-(forward-backward checked) and the camera pose is solved from those 2D-3D pairs with
-COLMAP's LO-RANSAC P3P on the fisheye model plus refinement. Every ``refresh_every``
+(forward-backward checked) and the camera pose is refined from those 2D-3D pairs, starting at the
+constant-velocity prediction (robust loss, fisheye model); COLMAP's LO-RANSAC P3P plus refinement solves
+it instead on frames with new descriptor matches, after a loss, or when the refined pose leaves more than
+a tenth of the tracks off (``follow_fraction``). Every ``refresh_every``
 frames, and whenever tracking thins out, SIFT features of the frame are matched against the
 descriptors of the map keyframes nearest to the predicted pose (all keyframes after a loss),
 which adds points and removes KLT drift. A frame whose pose has too few inliers has no visual
