@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/fidelity_speed.py [--root DIR] [--demos 4] [--seed 7] [--reuse]
-        [--camera hero9] [--work-width 640]
+        [--camera hero9] [--work-width 640] [--executor auto] [--repeat 1]
 
 Synthesizes (unless ``--reuse`` finds it in ``--root``) a ``cup_arrangement`` session with the
 ``hero9`` virtual camera (2704x2028 at 59.94 fps, 60 Mbit/s H.264, rolling shutter): mapping,
@@ -16,6 +16,8 @@ gripper calibration and ``--demos`` demonstrations. Then, in one run on this mac
    catalog) in a fresh data root holding only this scene, its wall time, and its peak memory (the
    resident memory of the process and all its children together, sampled every 0.2 s).
 
+With ``--repeat N`` it runs N chains, each between two floors, and prints the median ratio as well.
+
 Prints the ratio chain / floor (target <= 2.0) and the peak (target <= 4 GB), with the time of each
 stage from the run's Dagster step statistics. Asserts nothing: these machines are shared.
 """
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -122,6 +125,10 @@ def main() -> int:
     ap.add_argument("--reuse", action="store_true", help="reuse the session already synthesized in --root")
     ap.add_argument("--work-width", type=int, default=None,
                     help="working resolution (px wide) of the proxies (default: umi_ops.ingest.proxy.WORK_WIDTH)")
+    ap.add_argument("--executor", default="auto", choices=["auto", "in-process", "multiprocess"],
+                    help="umi run --executor (default auto)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="chains to run, each between two floors (the machine's speed drifts): prints the median")
     args = ap.parse_args()
     root = args.root or Path(tempfile.mkdtemp(prefix="umi_fidelity_"))
     scene_dir = root / "sessions" / args.scene
@@ -140,7 +147,25 @@ def main() -> int:
     floor_before, n_frames = decode_floor(videos)
     print(f"decode floor (before the chain): {floor_before:.1f} s for {n_frames} frames "
           f"({n_frames / floor_before:.1f} frames/s)")
+    ratios: list[float] = []
+    for rep in range(args.repeat):
+        if args.repeat > 1:
+            print(f"--- chain {rep + 1}/{args.repeat}")
+        result = run_chain(args, root, scene_dir, videos, floor_before)
+        if result is None:
+            return 1
+        ratios.append(result[0])
+        floor_before = result[1]  # the floor after this chain is the one before the next
+    if len(ratios) > 1:
+        print(f"chain / decode floor, {len(ratios)} chains each between its two floors: "
+              f"{', '.join(f'{r:.2f}' for r in ratios)}; median {statistics.median(ratios):.2f} (target <= 2.0)")
+    return 0
 
+
+def run_chain(args: argparse.Namespace, root: Path, scene_dir: Path, videos: list[Path],
+              floor_before: float) -> tuple[float, float] | None:
+    """One ``umi run`` of the scene in a fresh data root, then the floor again: (chain / mean floor, floor after);
+    None when the run failed."""
     # The chain in a fresh data root holding only this scene (a link to its folder: raw inputs untouched).
     run_root = Path(tempfile.mkdtemp(prefix="umi_fidelity_run_", dir=root))
     (run_root / "sessions").mkdir()
@@ -151,8 +176,8 @@ def main() -> int:
     umi = Path(sys.executable).with_name("umi")
     cpu_before = cpu_times()
     t = time.perf_counter()
-    proc = subprocess.Popen([str(umi), "run", args.scene, "--data-root", str(run_root)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen([str(umi), "run", args.scene, "--data-root", str(run_root), "--executor", args.executor],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     mem = PeakMemory(proc.pid)
     out, _ = proc.communicate()
     chain_s = time.perf_counter() - t
@@ -160,7 +185,7 @@ def main() -> int:
     print(out.rstrip())
     if proc.returncode != 0:
         print(f"umi run failed (exit {proc.returncode})")
-        return 1
+        return None
     print("stage seconds (Dagster step statistics):")
     for step, sec in step_seconds(run_root):
         print(f"  {step:<28} {sec:7.1f} s")
@@ -173,7 +198,7 @@ def main() -> int:
     print(f"chain / decode floor: {chain_s / floor_s:.2f} (target <= 2.0)")
     print(f"peak memory (process tree, resident): {peak / 2**30:.2f} GiB (target <= 4 GB = {4e9 / 2**30:.2f} GiB)")
     shutil.rmtree(run_root / "dagster_home", ignore_errors=True)
-    return 0
+    return chain_s / floor_s, floor_after
 
 
 if __name__ == "__main__":
