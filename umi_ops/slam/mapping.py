@@ -69,7 +69,7 @@ class MapOptions:
     min_tag_views: int = 2
     seed: int = 0
     threads: int = 1  # SfM threads: with more, COLMAP's global SfM is not bit-for-bit repeatable
-    workers: int = 2  # videos (keyframe selection) and keyframes (features) handled side by side, in threads
+    workers: int = 2  # videos (keyframe selection) and keyframes (features) side by side in threads (the stage's workers)
     match_threads: int = 1  # with more, pairs reach the database in thread order and the SfM result varies
     ba_global_ratio: float = 1.1  # COLMAP's global bundle adjustment each time the model grows this much
     extension_keyframes: int = 12
@@ -378,7 +378,7 @@ def build_map(
     # Videos side by side (OpenCV and the decoder let go of Python's lock); each video's keyframes as alone.
     with ThreadPoolExecutor(max_workers=max(1, opts.workers)) as ex:
         selected = list(ex.map(select, [*mapping_videos, *extension_videos]))
-    for (video_id, _), kfs in zip(mapping_videos, selected, strict=False):
+    for (video_id, _), kfs in zip(mapping_videos, selected[:len(mapping_videos)], strict=True):
         say(f"{video_id}: {len(kfs)} keyframes")
         keyframes.extend(kfs)
     for (video_id, _), kfs in zip(extension_videos, selected[len(mapping_videos):], strict=True):

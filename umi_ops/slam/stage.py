@@ -18,7 +18,7 @@ import multiprocessing as mp
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
@@ -249,7 +249,7 @@ def map_scene(
         try:
             sm = build_map([(r["video_id"], work_source(r)[0]) for r in rows], intr, map_dir, tags=cfg.tags, mask=mask,
                            extension_videos=ext,
-                           accel_at=_accel_lookup(imu, frames, load_imu_alignment(cfg.calibration_dir or scene_dir)), opts=cfg.mapping, work_root=work_root,
+                           accel_at=_accel_lookup(imu, frames, load_imu_alignment(cfg.calibration_dir or scene_dir)), opts=replace(cfg.mapping, workers=cfg.workers), work_root=work_root,
                            progress=progress)
         except MappingError as e:
             summary["reason"] = str(e)
