@@ -40,7 +40,7 @@ from umi_ops.artifacts import make_temp_dir, temp_prefix
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import TagConfig
 from umi_ops.markers.detect import TagDetector
-from umi_ops.slam.features import Features, SiftExtractor, frame_stride, iter_frames
+from umi_ops.slam.features import Features, SiftExtractor, frame_count, frame_stride, frames_at, iter_frames
 
 __all__ = [
     "Keyframe", "MapOptions", "MappingError", "SceneMap", "build_map", "colmap_camera", "load_map", "save_map",
@@ -375,16 +375,28 @@ def build_map(
         return select_keyframes(iter_frames(path, frame_stride(path, opts.select_fps)), extractor, detector,
                                 video_id, opts)
 
+    def extend(video: tuple[str, Path]) -> list[Keyframe]:
+        # "map as initialization": a demo's views join the map, evenly spread over its frames (no motion search:
+        # the map takes only a few of a demo's frames, and they are matched to the rest by retrieval)
+        video_id, path = video
+        n = frame_count(path)
+        if n <= 0:  # the container does not say how many frames it holds: choose by motion, then thin out
+            kfs = select(video)
+            k = min(len(kfs), opts.extension_keyframes)
+            return [kfs[int(i * len(kfs) / k)] for i in range(k)]
+        k = min(n, opts.extension_keyframes)
+        return [Keyframe(video_id, i, gray, None, None) for i, gray in
+                frames_at(path, (int((j + 0.5) * n / k) for j in range(k)))]
+
     # Videos side by side (OpenCV and the decoder let go of Python's lock); each video's keyframes as alone.
     with ThreadPoolExecutor(max_workers=max(1, opts.workers)) as ex:
-        selected = list(ex.map(select, [*mapping_videos, *extension_videos]))
-    for (video_id, _), kfs in zip(mapping_videos, selected[:len(mapping_videos)], strict=True):
+        found = list(ex.map(lambda job: job[0](job[1]),
+                            [*((select, v) for v in mapping_videos), *((extend, v) for v in extension_videos)]))
+    selected, extended = found[:len(mapping_videos)], found[len(mapping_videos):]
+    for (video_id, _), kfs in zip(mapping_videos, selected, strict=True):
         say(f"{video_id}: {len(kfs)} keyframes")
         keyframes.extend(kfs)
-    for (video_id, _), kfs in zip(extension_videos, selected[len(mapping_videos):], strict=True):
-        # "map as initialization": demo views join the map
-        if len(kfs) > opts.extension_keyframes:
-            kfs = [kfs[int(i * len(kfs) / opts.extension_keyframes)] for i in range(opts.extension_keyframes)]
+    for (video_id, _), kfs in zip(extension_videos, extended, strict=True):
         say(f"{video_id}: {len(kfs)} keyframes extend the map")
         keyframes.extend(kfs)
     if len(keyframes) > opts.max_keyframes:

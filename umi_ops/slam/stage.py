@@ -318,7 +318,8 @@ def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8]
                   cfg: SlamConfig) -> tuple[pa.Table, dict[str, object]]:
     cv2.setNumThreads(1)
     sm, index = _map_and_index(map_dir)
-    extractor = SiftExtractor(image_mask(sm.intrinsics, mask_excluded), max_features=cfg.mapping.max_features)
+    extractor = SiftExtractor(image_mask(sm.intrinsics, mask_excluded),
+                              max_features=cfg.localize.max_features or cfg.mapping.max_features)
     n = len(job.t_ns)
     correct = None
     if cfg.rolling_shutter and job.readout_s > 0 and len(job.imu_t_ns) > 1:
