@@ -101,7 +101,7 @@ def iter_frames(path: Path | str, stride: int = 1) -> Iterator[tuple[int, U8]]:
 def frames_at(path: Path | str, wanted: Iterable[int]) -> Iterator[tuple[int, U8]]:
     """``(frame_idx, gray)`` of the frames of the video at ``path`` whose index is in ``wanted``, in order (every
     frame up to the last wanted one is decoded, only those are converted)."""
-    todo = sorted(set(int(i) for i in wanted))
+    todo = sorted({int(i) for i in wanted})
     if not todo:
         return
     with av.open(str(path)) as container:
