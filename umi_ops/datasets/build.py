@@ -32,7 +32,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +51,7 @@ from umi_ops.datasets.images import ImagePrep
 from umi_ops.datasets.lerobot_export import LeRobotWriter, VideoSettings
 from umi_ops.datasets.stats import ImageStats, RunningStats
 from umi_ops.datasets.zarr_export import ReplayBufferWriter, lowdim_keys, zip_replay_buffer
+from umi_ops.ingest.proxy import work_step
 
 __all__ = ["build_dataset"]
 
@@ -70,6 +71,7 @@ class _Plan:
     video_names: list[str]  # video_id code -> video_id
     video_paths: dict[str, Path]
     source_video_size: tuple[int, int] | None = None  # (width, height) of every video used; None if they differ
+    video_steps: dict[str, int] = field(default_factory=dict)  # video_id -> its file's videos.work_step (default 1)
 
 
 def _require(table: pa.Table, name: str, columns: tuple[str, ...] | list[str]) -> None:
@@ -141,6 +143,7 @@ def _plan(episodes: pa.Table, steps: pa.Table, videos: pa.Table, cfg: DatasetCon
 
     # The file later stages decode: the working-resolution proxy when ingest wrote one (umi_ops.ingest.proxy).
     table = {str(r["video_id"]): r.get("work_path") or r["path"] for r in videos.to_pylist()}
+    steps = {str(r["video_id"]): work_step(r) for r in videos.to_pylist()}
     video_paths: dict[str, Path] = {}
     video_names = names["video_id"]
     for vid in (video_names[k] for k in np.unique(cols["video_id"]).tolist()):
@@ -153,7 +156,7 @@ def _plan(episodes: pa.Table, steps: pa.Table, videos: pa.Table, cfg: DatasetCon
             raise VideoReadError(f"{p}: video file of {vid!r} not found")
         video_paths[vid] = p
     return _Plan(ids, scenes, rows, n_robots, fps, cols, video_names, video_paths,
-                 _source_size(videos, set(video_paths)))
+                 _source_size(videos, set(video_paths)), {v: steps[v] for v in video_paths})
 
 
 def _source_size(videos: pa.Table, used: set[str]) -> tuple[int, int] | None:
@@ -262,7 +265,7 @@ def _write(plan: _Plan, root: Path, cfg: DatasetConfig, progress: Progress | Non
                         video_files_size_in_mb=cfg.video_files_size_in_mb)
           if cfg.export_lerobot else None)
     prep = ImagePrep(cfg.image_width, cfg.image_height, cfg.mirror_swap, cfg.mirror_polygons)
-    pool = FramePool(plan.video_paths, max_open=cfg.max_open_videos)
+    pool = FramePool(plan.video_paths, max_open=cfg.max_open_videos, steps=plan.video_steps)
     stats: dict[str, RunningStats | ImageStats] = {k: RunningStats(s) for k, (s, _) in lowdim_keys(R).items()}
     for i in range(R):
         stats[f"camera{i}_rgb"] = ImageStats()

@@ -94,10 +94,14 @@ class VideoFrames:
 
 
 class FramePool:
-    """Open :class:`VideoFrames` by ``video_id`` (at most ``max_open`` at once, least recently used closed)."""
+    """Open :class:`VideoFrames` by ``video_id`` (at most ``max_open`` at once, least recently used closed).
 
-    def __init__(self, paths: dict[str, Path], max_open: int = 4) -> None:
+    ``steps``: per video, its file holds every this many frames of the recording (``videos.work_step``, a proxy's);
+    :meth:`get` takes the recording's frame index and returns the file's nearest frame."""
+
+    def __init__(self, paths: dict[str, Path], max_open: int = 4, steps: dict[str, int] | None = None) -> None:
         self._paths = paths
+        self._steps = steps or {}
         self._max_open = max_open
         self._open: OrderedDict[str, VideoFrames] = OrderedDict()
 
@@ -115,7 +119,8 @@ class FramePool:
         return r
 
     def get(self, video_id: str, idx: int) -> NDArray[np.uint8]:
-        return self.reader(video_id).get(idx)
+        step = self._steps.get(video_id, 1)
+        return self.reader(video_id).get(idx if step == 1 else round(idx / step))
 
     def close(self) -> None:
         for r in self._open.values():

@@ -37,6 +37,7 @@ import pyarrow.compute as pc
 from numpy.typing import NDArray
 
 from umi_ops import se3
+from umi_ops.ingest.proxy import work_step
 
 __all__ = ["EPISODES_SCHEMA", "REJECT_KINDS", "STEPS_SCHEMA", "EpisodeConfig", "cut_episodes"]
 
@@ -98,6 +99,12 @@ class _Track:
     width: NDArray[np.float64]
     tcp: dict[str, NDArray[np.float64]]
     posed: NDArray[np.bool_] | None = None  # tracked or inertial
+    step: int = 1  # the video's decoded file holds every step-th frame (videos.work_step): steps take those
+
+    @property
+    def pickable(self) -> NDArray[np.bool_]:
+        """Usable frames that a step may take: those whose image the dataset can decode."""
+        return self.usable & (self.frame_idx % self.step == 0) if self.step > 1 else self.usable
 
     def why_unusable(self, notes: Mapping[str, Mapping[str, str]]) -> str:
         """What a video without a usable frame lacks, and why (``notes["pose"|"width"][video_id]``)."""
@@ -111,7 +118,7 @@ class _Track:
         return f"{self.video_id}: {what}" + (f" ({why})" if why else "")
 
 
-def _track(video_id: str, trajectories: pa.Table, widths: pa.Table) -> _Track:
+def _track(video_id: str, trajectories: pa.Table, widths: pa.Table, step: int = 1) -> _Track:
     tr = trajectories.filter(pc.field("video_id") == video_id).sort_by("frame_idx")
     wd = widths.filter(pc.field("video_id") == video_id)
     w_of = dict(zip(wd.column("frame_idx").to_pylist(), wd.column("gripper_width").to_pylist(), strict=True))
@@ -122,12 +129,13 @@ def _track(video_id: str, trajectories: pa.Table, widths: pa.Table) -> _Track:
     usable = posed & np.isfinite(width)
     tcp = {c: np.array(tr.column(c).to_numpy(zero_copy_only=False), dtype=np.float64)
            for c in se3.pose_column_names("tcp")}
-    return _Track(video_id, np.asarray(tr.column("t_ns").to_numpy(), dtype=np.int64), fi, usable, width, tcp, posed)
+    return _Track(video_id, np.asarray(tr.column("t_ns").to_numpy(), dtype=np.int64), fi, usable, width, tcp, posed,
+                  step)
 
 
 def _nearest_usable(tk: _Track, t: NDArray[np.int64], tol_ns: int) -> NDArray[np.int64]:
     """Per grid time, the row of the nearest usable frame within ``tol_ns``, else -1."""
-    rows = np.flatnonzero(tk.usable)
+    rows = np.flatnonzero(tk.pickable)
     if not len(rows):
         return np.full(len(t), -1, np.int64)
     ut = tk.t_ns[rows]
@@ -151,7 +159,7 @@ def _demo_episodes(scene: str, base_id: str, tracks: list[_Track], cfg: EpisodeC
     step_ns = round(1e9 / cfg.freq_hz)
     gap_tol = int(cfg.max_gap_s * 1e9 / 2) + 1
     sync_tol = int(cfg.max_sync_s * 1e9) + 1
-    usable_t = [tk.t_ns[tk.usable] for tk in tracks]
+    usable_t = [tk.t_ns[tk.pickable] for tk in tracks]
     vids = ",".join(tk.video_id for tk in tracks)
     if any(not len(u) for u in usable_t):
         none = [tk.why_unusable(notes) for tk, u in zip(tracks, usable_t, strict=True) if not len(u)]
@@ -258,7 +266,7 @@ def cut_episodes(scene: str, videos: pa.Table, trajectories: pa.Table, widths: p
                                       "; ".join(f"{r['file_name']}: {r['status']}" + (f" ({r['error']})" if r["error"]
                                                                                       else "") for r in bad)))
             continue
-        tracks = [_track(r["video_id"], trajectories, widths) for r in rows]
+        tracks = [_track(r["video_id"], trajectories, widths, work_step(r)) for r in rows]
         e, s = _demo_episodes(scene, base, tracks, cfg, notes or {})
         episodes += e
         steps += s

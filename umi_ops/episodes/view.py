@@ -17,7 +17,7 @@ import base64
 import html
 import io
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +25,7 @@ import numpy as np
 
 from umi_ops.artifacts import write_text_atomic
 from umi_ops.catalog import query
+from umi_ops.ingest.proxy import work_step
 
 __all__ = ["EpisodeView", "episode_view", "load_episode"]
 
@@ -41,6 +42,7 @@ class EpisodeView:
     videos: dict[str, str]  # video_id -> file path
     map_points: np.ndarray  # (N, 3) map points in the world frame
     table_tag_size: float
+    video_steps: dict[str, int] = field(default_factory=dict)  # video_id -> videos.work_step of its file (1)
 
 
 def _sql_str(s: str) -> str:
@@ -66,12 +68,14 @@ def load_episode(root: Path, episode_id: str) -> EpisodeView:
     steps = _rows(root, "SELECT * FROM steps WHERE episode_id = " + _sql_str(episode_id)
                   + " ORDER BY robot_idx, step_idx")
     ids = sorted({s["video_id"] for s in steps} | set(str(ep["video_ids"] or "").split(",")) - {""})
-    videos = {}
+    videos, video_steps = {}, {}
     if ids:
         in_list = ", ".join(_sql_str(i) for i in ids)
-        videos = {r["video_id"]: r.get("work_path") or r["path"] for r in _rows(
-            root, f"SELECT * FROM videos WHERE scene = {_sql_str(ep['scene'])} AND video_id IN ({in_list})")}
-    return EpisodeView(ep, steps, videos, _map_points(root, str(ep["scene"])), TagConfig().table_tag_size)
+        found = _rows(root, f"SELECT * FROM videos WHERE scene = {_sql_str(ep['scene'])} AND video_id IN ({in_list})")
+        videos = {r["video_id"]: r.get("work_path") or r["path"] for r in found}
+        video_steps = {r["video_id"]: work_step(r) for r in found}
+    return EpisodeView(ep, steps, videos, _map_points(root, str(ep["scene"])), TagConfig().table_tag_size,
+                       video_steps)
 
 
 def _map_points(root: Path, scene: str) -> np.ndarray:
@@ -196,9 +200,10 @@ def render_html(v: EpisodeView, frame_width: int = FRAME_WIDTH_PX) -> str:
             path = v.videos.get(vid)
             if path is None or not Path(path).exists():
                 continue
-            got = _frames(Path(path), [int(st[i]["frame_idx"]) for i in idx], frame_width)
+            step = v.video_steps.get(vid, 1)  # the file holds every step-th frame of the recording
+            got = _frames(Path(path), [round(int(st[i]["frame_idx"]) / step) for i in idx], frame_width)
             for i in idx:
-                uris[i] = got.get(int(st[i]["frame_idx"]))
+                uris[i] = got.get(round(int(st[i]["frame_idx"]) / step))
         frames[r] = uris
     facts = [("scene", str(ep["scene"])), ("videos", str(ep["video_ids"])),
              ("duration", f"{float(ep['duration_s'] or 0):.1f} s, {ep['n_steps']} steps"), *_verdict(ep)]

@@ -35,12 +35,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from umi_ops.artifacts import sweep_dead_temps, temp_prefix
+from umi_ops.numeric import rate_stride
 
-__all__ = ["PROXY_CRF", "PROXY_PRESET", "WORK_WIDTH", "ProxyWriter", "needs_proxy", "shrink", "work_size", "work_source"]
+__all__ = [
+    "PROXY_CRF", "PROXY_PRESET", "WORK_FPS", "WORK_WIDTH", "ProxyWriter", "needs_proxy", "proxy_step", "shrink",
+    "work_size", "work_source", "work_step", "work_stride",
+]
 
 #: Width of the working resolution (pixels); the height keeps the recording's aspect ratio. The environment
 #: variable ``UMI_WORK_WIDTH`` sets another (``benchmarks/fidelity_speed.py --work-width`` measures them).
 WORK_WIDTH = int(os.environ.get("UMI_WORK_WIDTH", "640"))
+#: Frames a second the proxy keeps at most: every later stage looks at a recording at about 30 frames a second or
+#: fewer (tags, the SLAM front end, map keyframes; the inertial smoother carries the pose across the frames between),
+#: so a 59.94 fps recording's proxy holds every other frame (:func:`proxy_step`): half the resizing and encoding at
+#: ingest, half the decoding in every later stage. ``UMI_WORK_FPS`` sets another rate (0: every frame).
+WORK_FPS = float(os.environ.get("UMI_WORK_FPS", "30"))
 #: Constant quality of the proxy's H.264 (near-lossless at this size: 50 dB PSNR against the resized frame).
 PROXY_CRF = 12
 #: x264's fastest preset (no CABAC, no B-frames): measured at 640x480 against ``veryfast``, about 1 ms a frame to
@@ -57,22 +66,43 @@ def work_size(width: int, height: int, work_width: int = WORK_WIDTH) -> tuple[in
     return work_width, max(h, 2)
 
 
+def proxy_step(fps: float, work_fps: float = WORK_FPS) -> int:
+    """Every how many frames of a ``fps`` recording its proxy keeps one (2 at 59.94 fps, 1 at 29.97 fps)."""
+    return rate_stride(fps, work_fps)
+
+
+def work_step(row: Mapping[str, Any]) -> int:
+    """For a ``videos`` row: the file later stages decode (:func:`work_source`) holds every this many frames of the
+    recording, frame ``k`` of the file being the recording's frame ``k * step`` (``work_step``; 1 when the table
+    does not say)."""
+    return int(row.get("work_step") or 1)
+
+
+def work_stride(stride: int, step: int) -> int:
+    """The stride, in the recording's frames, that a reader of a file holding every ``step``-th frame uses when it
+    wants every ``stride``-th: the nearest multiple of ``step`` at or above ``stride``."""
+    return step * max(1, -(-max(stride, 1) // step))
+
+
 def needs_proxy(width: int, height: int, n_chapters: int = 1, work_width: int = WORK_WIDTH) -> bool:
     """Whether a recording is read through a proxy: above the working resolution, or split in chapters."""
     return n_chapters > 1 or work_size(width, height, work_width) != (width, height)
 
 
 class ProxyWriter:
-    """Encodes decoded frames, resized to ``width`` x ``height``, into the proxy MP4 at ``path``.
+    """Encodes decoded frames, resized to ``width`` x ``height``, into the proxy MP4 at ``path``: every ``step``-th
+    frame of a recording of ``fps`` frames a second (the proxy's rate is ``fps / step``).
 
     Use as a context manager: the file appears under its name only when the block ends without an
-    error. :meth:`add` takes PyAV frames (any pixel format) and returns the working-resolution gray
-    image (the Y plane) for whoever needs it."""
+    error. :meth:`add` takes each PyAV frame of the recording in turn (any pixel format) and returns the
+    working-resolution gray image (the Y plane) of the frames it keeps for whoever needs it."""
 
-    def __init__(self, path: Path, width: int, height: int, fps: Fraction) -> None:
+    def __init__(self, path: Path, width: int, height: int, fps: Fraction, step: int = 1) -> None:
         self.path = Path(path)
-        self.width, self.height, self.fps = int(width), int(height), Fraction(fps)
-        self.n = 0
+        self.width, self.height, self.step = int(width), int(height), max(1, int(step))
+        self.fps = Fraction(fps) / self.step  # the proxy's frame rate
+        self.n = 0  # frames encoded
+        self.seen = 0  # frames of the recording given to add
         self._tmp: Path | None = None
         self._container: av.container.OutputContainer | None = None
         self._stream: av.video.stream.VideoStream | None = None
@@ -112,8 +142,12 @@ class ProxyWriter:
                 pass
 
     def add(self, frame: av.VideoFrame, gray: bool = True) -> NDArray[np.uint8] | None:
-        """Encode one frame; return its working-resolution gray image (H, W) uint8 (None when not ``gray``)."""
+        """Take the recording's next frame: encode it when the proxy keeps it (every ``step``-th), and return its
+        working-resolution gray image (H, W) uint8 (None when not ``gray`` or not kept)."""
         assert self._container is not None and self._stream is not None, "use ProxyWriter as a context manager"
+        self.seen += 1
+        if (self.seen - 1) % self.step:
+            return None
         small = shrink(frame, self.width, self.height)
         small.pts = self.n
         small.time_base = 1 / self.fps

@@ -92,7 +92,7 @@ import numpy.typing as npt
 import yaml
 
 from umi_ops.config import TagConfig
-from umi_ops.ingest.proxy import ProxyWriter
+from umi_ops.ingest.proxy import ProxyWriter, work_stride
 
 __all__ = [
     "DEFAULT_TAGS",
@@ -366,6 +366,8 @@ def content_features(
     sampler = sampler or TagSampler(tags)
     n_pairs = len(tags.finger_tag_ids)
     step = sample_step(fps, n_frames)
+    if proxy is not None:  # the samples are frames the proxy keeps (measured at its resolution)
+        step = work_stride(step, proxy.step)
     pair_frames = [0] * n_pairs
     table_frames = 0
     n_sampled = 0

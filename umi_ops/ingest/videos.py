@@ -14,7 +14,9 @@ into three tables, each with its schema defined once here:
   camera split, GH02xxxx..: the first chapter's row is the whole recording, ``chapters`` lists
   its files; see :func:`chapter_of`). Role, gripper and pairing: :mod:`umi_ops.ingest.roles`.
   ``work_path`` is the file later stages decode: the working-resolution proxy written while
-  the recording is decoded here (:mod:`umi_ops.ingest.proxy`), or the recording itself.
+  the recording is decoded here (:mod:`umi_ops.ingest.proxy`), or the recording itself; it holds
+  every ``work_step``-th frame of the recording (2 for a 59.94 fps recording's proxy: frame ``k`` of
+  the file is the recording's frame ``2k``).
 - ``frames`` (:data:`FRAMES_SCHEMA`): one row per video frame of the ``ok`` and ``rejected``
   videos, sorted by ``video_id, frame_idx``. ``t_ns`` is ``start_t_ns`` plus the frame's
   sample time of the video track's ``stts`` table, so variable frame timing is kept as
@@ -60,7 +62,7 @@ import pyarrow.compute as pc
 from umi_ops.config import TagConfig
 from umi_ops.gopro.mp4 import Mp4Error, read_movie
 from umi_ops.gopro.reader import IMU_SCHEMA, GoProError, GoProFile, imu_table, read_gopro
-from umi_ops.ingest.proxy import WORK_WIDTH, ProxyWriter, needs_proxy, work_size
+from umi_ops.ingest.proxy import WORK_WIDTH, ProxyWriter, needs_proxy, proxy_step, work_size
 from umi_ops.ingest.roles import (
     DEFAULT_TAGS,
     ContentFeatures,
@@ -131,6 +133,7 @@ VIDEOS_SCHEMA = pa.schema(
         pa.field("work_path", pa.string()),  # what later stages decode: a working-resolution proxy, or ``path``
         pa.field("work_width", pa.int32()),
         pa.field("work_height", pa.int32()),
+        pa.field("work_step", pa.int32()),  # work_path holds every work_step-th frame of the recording
         pa.field("readout_ms", pa.float64()),  # rolling-shutter readout (telemetry SROT); null: not recorded
     ]
 )
@@ -424,8 +427,9 @@ def _decode_features(v: _Video, path: Path, sampler: TagSampler, tags: TagConfig
     w, h = int(row["width"]), int(row["height"])
     proxy = None
     if proxy_dir is not None and needs_proxy(w, h, len(paths), work_width):
+        fps = Fraction(int(row["fps_num"]), int(row["fps_den"]))
         proxy = ProxyWriter(Path(proxy_dir) / f"{Path(str(row['file_name'])).stem}.mp4", *work_size(w, h, work_width),
-                            Fraction(int(row["fps_num"]), int(row["fps_den"])))
+                            fps, step=proxy_step(float(fps)))
     try:
         with proxy if proxy is not None else contextlib.nullcontext():
             v.features = content_features(
@@ -442,9 +446,9 @@ def _decode_features(v: _Video, path: Path, sampler: TagSampler, tags: TagConfig
         v.fail(f"{path}: video data cannot be decoded ({type(e).__name__}: {e})")
         return
     if proxy is not None:
-        row.update(work_path=str(proxy.path), work_width=proxy.width, work_height=proxy.height)
+        row.update(work_path=str(proxy.path), work_width=proxy.width, work_height=proxy.height, work_step=proxy.step)
     else:
-        row.update(work_path=row["path"], work_width=w, work_height=h)
+        row.update(work_path=row["path"], work_width=w, work_height=h, work_step=1)
     f = v.features
     if f.n_decoded == 0:
         v.fail(f"{path}: no video frame could be decoded")

@@ -213,20 +213,23 @@ def detect_video(
     *,
     video_id: str | None = None,
     stride: int = 1,
+    step: int = 1,
     progress: Callable[[int], None] | None = None,
 ) -> pa.Table:
     """Tags of every ``stride``-th frame of the video at ``path`` (:data:`TAG_DETECTIONS_SCHEMA`).
 
-    ``video_id`` defaults to the file stem. ``progress(frame_idx)`` is called after each searched
-    frame. The frames must have the intrinsics' resolution (the intrinsics of another
+    ``step``: the file holds every ``step``-th frame of the recording (a proxy, :func:`umi_ops.ingest.proxy.
+    work_step`); ``stride`` and the detections' ``frame_idx`` count the recording's frames, and ``stride`` is a
+    multiple of ``step``. ``video_id`` defaults to the file stem. ``progress(frame_idx)`` is called after each
+    searched frame. The frames must have the intrinsics' resolution (the intrinsics of another
     resolution are rescaled with :meth:`FisheyeIntrinsics.scaled`)."""
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}")
+    if stride < 1 or step < 1 or stride % step:
+        raise ValueError(f"stride must be a positive multiple of step, got stride {stride}, step {step}")
     p = Path(path)
     vid = video_id if video_id is not None else p.stem
     detector: TagDetector | None = None
     rows: list[tuple[int, TagDetection]] = []
-    for i, gray in enumerate(iter_gray_frames(p, stride)):
+    for i, gray in enumerate(iter_gray_frames(p, stride // step)):
         k = i * stride
         if detector is None:
             h, w = gray.shape

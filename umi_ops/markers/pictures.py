@@ -28,8 +28,10 @@ __all__ = ["Sample", "sample_frames", "scene_picture"]
 Sample = tuple[str, NDArray[np.uint8], pa.Table]  # (label, BGR image (H,W,3), that frame's detection rows)
 
 
-def sample_frames(video_path: Path, detections: pa.Table, n: int = 3, label: str | None = None) -> list[Sample]:
-    """Up to ``n`` frames of the video, spread over it, each the one with most tags in its stretch."""
+def sample_frames(video_path: Path, detections: pa.Table, n: int = 3, label: str | None = None,
+                  step: int = 1) -> list[Sample]:
+    """Up to ``n`` frames of the video, spread over it, each the one with most tags in its stretch (``step``: the
+    file holds every ``step``-th frame of the recording, whose frames the detections count)."""
     f = np.asarray(detections.column("frame_idx").to_numpy(), dtype=np.int64)
     if f.size == 0:
         return []
@@ -37,7 +39,8 @@ def sample_frames(video_path: Path, detections: pa.Table, n: int = 3, label: str
     bounds = np.linspace(0, len(counts), n + 1).astype(int)
     picks = sorted({int(a + np.argmax(counts[a:b])) for a, b in pairwise(bounds.tolist()) if b > a})
     out: list[Sample] = []
-    for k, gray in enumerate(iter_gray_frames(Path(video_path))):
+    for i, gray in enumerate(iter_gray_frames(Path(video_path))):
+        k = i * step
         if k in picks:
             rows = detections.filter(pa.array(f == k))
             bgr = np.asarray(cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR), dtype=np.uint8)

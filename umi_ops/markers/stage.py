@@ -22,7 +22,7 @@ import pyarrow.compute as pc
 
 from umi_ops.camera.fisheye import UMI_HERO9_2_7K, FisheyeIntrinsics
 from umi_ops.config import TagConfig
-from umi_ops.ingest.proxy import work_source
+from umi_ops.ingest.proxy import work_source, work_step, work_stride
 from umi_ops.ingest.roles import CALIB_MIN_CYCLES, calibration_near_misses
 from umi_ops.markers.detect import TAG_DETECTIONS_SCHEMA, detect_video
 from umi_ops.markers.width import (
@@ -68,8 +68,9 @@ def scene_intrinsics(scene_dir: Path, width: int, height: int,
     return intr, src
 
 
-def _detect_one(path: str, video_id: str, intr: FisheyeIntrinsics, tags: TagConfig, stride: int) -> pa.Table:
-    return detect_video(path, intr, tags, video_id=video_id, stride=stride)
+def _detect_one(path: str, video_id: str, intr: FisheyeIntrinsics, tags: TagConfig, stride: int,
+                step: int = 1) -> pa.Table:
+    return detect_video(path, intr, tags, video_id=video_id, stride=stride, step=step)
 
 
 #: how much the tag search's worker processes yield the CPU (``os.nice``): the tag search is off the scene's
@@ -105,8 +106,8 @@ def detect_scene(
     for r in rows:
         path, w, h = work_source(r)
         intr, _ = scene_intrinsics(scene_dir, w, h, intrinsics)
-        stride = tag_stride(r["fps"], r["role"])
-        jobs.append((str(path), str(r["video_id"]), intr, tags, stride))
+        step = work_step(r)
+        jobs.append((str(path), str(r["video_id"]), intr, tags, work_stride(tag_stride(r["fps"], r["role"]), step), step))
     tables: list[pa.Table] = []
     if workers <= 1 or len(jobs) <= 1:
         for k, j in enumerate(jobs):
@@ -222,6 +223,6 @@ def scene_marker_picture(
         r = by_role.get(role)
         if r is not None:
             samples += sample_frames(work_source(r)[0], _video_rows(detections, str(r["video_id"])), n=1,
-                                     label=f"{r['file_name']} ({role})")
+                                     label=f"{r['file_name']} ({role})", step=work_step(r))
     demo_ids = sorted(set(widths.column("video_id").to_pylist()))
     return scene_picture(out_path, samples, [_video_rows(widths, v) for v in demo_ids], title=title)

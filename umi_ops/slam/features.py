@@ -92,9 +92,13 @@ def image_mask(intr: FisheyeIntrinsics, excluded: U8 | None = None, max_theta_de
     return m
 
 
-def iter_frames(path: Path | str, stride: int = 1) -> Iterator[tuple[int, U8]]:
-    """``(frame_idx, gray)`` of every ``stride``-th decoded frame of the video at ``path``."""
-    for i, gray in enumerate(iter_gray_frames(Path(path), stride)):
+def iter_frames(path: Path | str, stride: int = 1, step: int = 1) -> Iterator[tuple[int, U8]]:
+    """``(frame_idx, gray)`` of every ``stride``-th frame of a recording read from the video at ``path``, which holds
+    every ``step``-th frame of it (a proxy: :func:`umi_ops.ingest.proxy.work_step`); ``stride`` and ``frame_idx``
+    count the recording's frames, and ``stride`` is a multiple of ``step``."""
+    if stride < 1 or step < 1 or stride % step:
+        raise ValueError(f"stride must be a positive multiple of step, got stride {stride}, step {step}")
+    for i, gray in enumerate(iter_gray_frames(Path(path), stride // step)):
         yield i * stride, gray
 
 

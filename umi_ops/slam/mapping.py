@@ -341,8 +341,13 @@ def _gravity(
     return np.asarray(np.mean(f_world, axis=0), dtype=np.float64)
 
 
+#: A video the map reads: ``(video_id, path)``, or ``(video_id, path, step)`` for a file holding every ``step``-th
+#: frame of the recording (a proxy, :func:`umi_ops.ingest.proxy.work_step`); keyframes count the recording's frames.
+MapVideo = tuple[str, Path] | tuple[str, Path, int]
+
+
 def build_map(
-    mapping_videos: Sequence[tuple[str, Path]],
+    mapping_videos: Sequence[MapVideo],
     intr: FisheyeIntrinsics,
     out_dir: Path,
     *,
@@ -352,7 +357,7 @@ def build_map(
     opts: MapOptions | None = None,
     work_root: Path | None = None,
     progress: Callable[[str], None] | None = None,
-    extension_videos: Sequence[tuple[str, Path]] = (),
+    extension_videos: Sequence[MapVideo] = (),
 ) -> SceneMap:
     """Map the scene from ``(video_id, path)`` mapping videos; write the reconstruction to ``out_dir``.
 
@@ -370,22 +375,22 @@ def build_map(
     extractor = SiftExtractor(mask, max_features=opts.max_features)
     detector = TagDetector(intr, tags)
     keyframes: list[Keyframe] = []
-    def select(video: tuple[str, Path]) -> list[Keyframe]:
-        video_id, path = video
-        return select_keyframes(iter_frames(path, frame_stride(path, opts.select_fps)), extractor, detector,
-                                video_id, opts)
+    def select(video: MapVideo) -> list[Keyframe]:
+        video_id, path, step = _unpack(video)
+        stride = frame_stride(path, opts.select_fps) * step  # the file's own rate, in the recording's frames
+        return select_keyframes(iter_frames(path, stride, step), extractor, detector, video_id, opts)
 
-    def extend(video: tuple[str, Path]) -> list[Keyframe]:
+    def extend(video: MapVideo) -> list[Keyframe]:
         # "map as initialization": a demo's views join the map, evenly spread over its frames (no motion search:
         # the map takes only a few of a demo's frames, and they are matched to the rest by retrieval)
-        video_id, path = video
+        video_id, path, step = _unpack(video)
         n = frame_count(path)
         if n <= 0:  # the container does not say how many frames it holds: choose by motion, then thin out
             kfs = select(video)
             k = min(len(kfs), opts.extension_keyframes)
             return [kfs[int(i * len(kfs) / k)] for i in range(k)]
         k = min(n, opts.extension_keyframes)
-        return [Keyframe(video_id, i, gray, None, None) for i, gray in
+        return [Keyframe(video_id, i * step, gray, None, None) for i, gray in
                 frames_at(path, (int((j + 0.5) * n / k) for j in range(k)))]
 
     # Videos side by side (OpenCV and the decoder let go of Python's lock); each video's keyframes as alone.
@@ -393,10 +398,10 @@ def build_map(
         found = list(ex.map(lambda job: job[0](job[1]),
                             [*((select, v) for v in mapping_videos), *((extend, v) for v in extension_videos)]))
     selected, extended = found[:len(mapping_videos)], found[len(mapping_videos):]
-    for (video_id, _), kfs in zip(mapping_videos, selected, strict=True):
+    for (video_id, *_), kfs in zip(mapping_videos, selected, strict=True):
         say(f"{video_id}: {len(kfs)} keyframes")
         keyframes.extend(kfs)
-    for (video_id, _), kfs in zip(extension_videos, extended, strict=True):
+    for (video_id, *_), kfs in zip(extension_videos, extended, strict=True):
         say(f"{video_id}: {len(kfs)} keyframes extend the map")
         keyframes.extend(kfs)
     if len(keyframes) > opts.max_keyframes:
@@ -430,6 +435,10 @@ def build_map(
                   gravity_angle_deg=angle, gravity_world=gravity, T_world_cam=poses)
     save_map(sm, out_dir)
     return sm
+
+
+def _unpack(video: MapVideo) -> tuple[str, Path, int]:
+    return (video[0], Path(video[1]), int(video[2])) if len(video) == 3 else (video[0], Path(video[1]), 1)
 
 
 def save_map(sm: SceneMap, out_dir: Path) -> Path:

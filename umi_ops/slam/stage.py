@@ -32,7 +32,7 @@ from umi_ops import se3
 from umi_ops.artifacts import write_text_atomic
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import GripperGeometry, TagConfig
-from umi_ops.ingest.proxy import work_source
+from umi_ops.ingest.proxy import work_source, work_step, work_stride
 from umi_ops.ingest.roles import no_mapping_reason
 from umi_ops.markers.stage import scene_intrinsics
 from umi_ops.slam.features import SiftExtractor, image_mask, iter_frames, learn_static_mask
@@ -244,13 +244,13 @@ def map_scene(
             map_dir.parent.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(map_dir.parent / LEARNED_MASK), excluded)
         mask = image_mask(intr, excluded)
-        ext = [(r["video_id"], work_source(r)[0]) for r in videos.to_pylist()
+        ext = [(r["video_id"], work_source(r)[0], work_step(r)) for r in videos.to_pylist()
                if cfg.extend_map_with_demos and r["status"] == "ok" and r["role"] == "demo" and r["n_frames"]]
         try:
-            sm = build_map([(r["video_id"], work_source(r)[0]) for r in rows], intr, map_dir, tags=cfg.tags, mask=mask,
-                           extension_videos=ext,
-                           accel_at=_accel_lookup(imu, frames, load_imu_alignment(cfg.calibration_dir or scene_dir)), opts=replace(cfg.mapping, workers=cfg.workers), work_root=work_root,
-                           progress=progress)
+            accel_at = _accel_lookup(imu, frames, load_imu_alignment(cfg.calibration_dir or scene_dir))
+            sm = build_map([(r["video_id"], work_source(r)[0], work_step(r)) for r in rows], intr, map_dir,
+                           tags=cfg.tags, mask=mask, extension_videos=ext, accel_at=accel_at,
+                           opts=replace(cfg.mapping, workers=cfg.workers), work_root=work_root, progress=progress)
         except MappingError as e:
             summary["reason"] = str(e)
         else:
@@ -297,6 +297,7 @@ class _VideoJob:
     csv_path: str
     readout_s: float = 0.0  # rolling shutter (videos.readout_ms); 0: a global shutter
     fps: float = 0.0  # videos.fps (0: unknown, every frame is looked at)
+    step: int = 1  # path holds every step-th frame of the recording (videos.work_step)
 
 
 _MAPS: dict[str, tuple[int, SceneMap, MapIndex]] = {}
@@ -332,9 +333,9 @@ def _localize_one(job: _VideoJob, map_dir: str, mask_excluded: NDArray[np.uint8]
             return np.array([np.interp(frame_t[k], gyro_t, job.gyro[:, i]) for i in range(3)])
 
         correct = rolling_shutter_correction(sm.intrinsics, job.readout_s, omega_at)
-    stride = cfg.localize.stride(job.fps)
-    found = localize_frames(iter_frames(job.path, stride), sm, index, extractor, cfg.localize.at_fps(job.fps / stride),
-                            correct=correct)
+    stride = work_stride(cfg.localize.stride(job.fps), job.step)  # the recording's frames; the file has every step-th
+    found = localize_frames(iter_frames(job.path, stride, job.step), sm, index, extractor,
+                            cfg.localize.at_fps(job.fps / stride), correct=correct)
     reason = None
     vis: list[VisualPose | None] = [None] * n
     for v in found:
@@ -423,7 +424,7 @@ def localize_scene(
             None if r["gripper_id"] is None else int(r["gripper_id"]),
             fr.column("t_ns").to_numpy().astype(np.int64), t_imu, acc, gyr,
             str(Path(csv_dir) / f"{Path(r['file_name']).stem}_camera_trajectory.csv"),
-            float(r.get("readout_ms") or 0.0) / 1e3, float(r.get("fps") or 0.0),
+            float(r.get("readout_ms") or 0.0) / 1e3, float(r.get("fps") or 0.0), work_step(r),
         ))
     tables: list[pa.Table] = []
     rows: list[dict[str, object]] = []
