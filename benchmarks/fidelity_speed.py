@@ -38,19 +38,22 @@ from pathlib import Path
 import av
 import psutil
 
+from umi_ops.ingest.roles import DECODE_THREADS
 from umi_ops.sim.session import CAMERAS, SynthConfig, synthesize
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def decode_floor(videos: list[Path]) -> tuple[float, int]:
-    """Seconds to decode every frame of ``videos`` once (frames dropped), and the number of frames."""
+    """Seconds to decode every frame of ``videos`` once (frames dropped), and the number of frames: the decoder's
+    threads as ingest sets them (``DECODE_THREADS``, the fastest count for the decoding alone too)."""
     n = 0
     t = time.perf_counter()
     for p in videos:
         with av.open(str(p)) as c:
             s = c.streams.video[0]
             s.thread_type = "AUTO"
+            s.codec_context.thread_count = DECODE_THREADS
             for _ in c.decode(s):
                 n += 1
     return time.perf_counter() - t, n

@@ -17,10 +17,10 @@ def _video(vid: str, status: str = "ok", pair: str | None = None, side: str | No
             "error": error, "pair_id": pair, "gripper_side": side}
 
 
-def _traj(vid: str, n: int, lost: list[range] = (), t0_ns: int = 0) -> tuple[list[dict], list[dict]]:
+def _traj(vid: str, n: int, lost: list[range] = (), t0_ns: int = 0, fps: float = FPS) -> tuple[list[dict], list[dict]]:
     rows, widths = [], []
     for k in range(n):
-        t = t0_ns + round(k * 1e9 / FPS)
+        t = t0_ns + round(k * 1e9 / fps)
         state = "lost" if any(k in r for r in lost) else "tracked"
         pose = {c: (None if state == "lost" else v) for c, v in
                 se3.pose_columns("tcp", se3.translation(0.001 * k, 0.0, 0.1)[None]).items()}
@@ -46,6 +46,18 @@ def test_single_demo_is_one_episode_with_steps_at_10_hz() -> None:
     assert [s["frame_idx"] for s in steps[:4]] == [0, 3, 6, 9]
     assert np.isclose(steps[10]["tcp_x"], 0.001 * steps[10]["frame_idx"])
     assert steps[10]["rel_x"] is None  # one gripper: no relative pose
+
+
+def test_steps_take_the_frames_a_proxy_holds() -> None:
+    # a 59.94 fps recording read through a proxy of its even frames (videos.work_step 2): every step's image exists
+    out = _cut([{**_video("s/A"), "work_step": 2}], [_traj("s/A", 600, fps=60000 / 1001)])
+    frames = out["steps"].column("frame_idx").to_pylist()
+    assert len(frames) == 100 and all(f % 2 == 0 for f in frames)
+    assert frames[:4] == [0, 6, 12, 18]  # 100 ms apart
+    t = np.array(out["steps"].column("t_ns").to_pylist())
+    assert np.abs(np.array(frames) * 1e9 * 1001 / 60000 - t).max() < 1e9 / 60  # the nearest even frame
+    plain = _cut([_video("s/A")], [_traj("s/A", 600, fps=60000 / 1001)])["steps"].column("frame_idx").to_pylist()
+    assert any(f % 2 for f in plain)  # without a proxy any frame will do
 
 
 def test_lost_stretches_trim_split_and_reject_short_pieces() -> None:

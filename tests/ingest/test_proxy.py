@@ -1,12 +1,19 @@
-"""The proxy's resize: anti-aliased, in the video range whatever the source's range."""
+"""The proxy: its resize anti-aliased and in the video range whatever the source's range; at most 30 frames a second
+(a 59.94 fps recording's proxy holds its even frames), read back by the recording's frame numbers."""
 
 from __future__ import annotations
+
+from fractions import Fraction
+from pathlib import Path
 
 import av
 import cv2
 import numpy as np
+import pytest
 
-from umi_ops.ingest.proxy import shrink, work_size
+from umi_ops.datasets.frames import FramePool, VideoFrames
+from umi_ops.ingest.proxy import ProxyWriter, proxy_step, shrink, work_size, work_stride
+from umi_ops.slam.features import frames_at, iter_frames
 
 
 def _frame(img: np.ndarray, fmt: str = "yuv420p") -> av.VideoFrame:
@@ -40,3 +47,31 @@ def test_shrink_does_not_alias() -> None:
     assert abs(point.mean() - 125) > 50  # sampling every 4th pixel sees one phase of the stripes only
     small = _gray(shrink(src, 320, 240))
     assert abs(small.mean() - 125) < 5 and small.std() < 8  # four times smaller: the stripes average out to gray
+
+
+def test_a_59_94_fps_recording_gets_a_30_fps_proxy_of_its_even_frames(tmp_path: Path) -> None:
+    fps = Fraction(60000, 1001)
+    assert proxy_step(float(fps)) == 2 and proxy_step(30000 / 1001) == 1
+    assert [work_stride(s, 2) for s in (1, 2, 3, 6)] == [2, 2, 4, 6] and work_stride(5, 1) == 5
+    levels = [20 + 15 * k for k in range(12)]  # each frame of the recording its own brightness
+    path = tmp_path / "GH010001.mp4"
+    with ProxyWriter(path, 32, 24, fps, step=2) as proxy:
+        grays = [proxy.add(_frame(np.full((48, 64), v)), gray=True) for v in levels]
+    assert [g is not None for g in grays] == [k % 2 == 0 for k in range(12)]
+    with av.open(str(path)) as c:
+        assert c.streams.video[0].average_rate == Fraction(30000, 1001)
+        got = [float(_gray(f).mean()) for f in c.decode(video=0)]
+    assert len(got) == 6
+    want = [float(_gray(shrink(_frame(np.full((48, 64), v)), 32, 24)).mean()) for v in levels[::2]]
+    assert np.allclose(got, want, atol=1.5), (got, want)
+    # readers count the recording's frames: frame 2k of the recording is the proxy's k-th
+    assert [k for k, _ in iter_frames(path, 2, 2)] == [0, 2, 4, 6, 8, 10]
+    assert [k for k, _ in iter_frames(path, 4, 2)] == [0, 4, 8]
+    with pytest.raises(ValueError, match="multiple of step"):
+        next(iter_frames(path, 3, 2))
+    assert [k for k, _ in frames_at(path, [4, 1])] == [1, 4]  # frames_at takes the file's own indices
+    pool = FramePool({"v": path}, steps={"v": 2})
+    try:
+        np.testing.assert_array_equal(pool.get("v", 6), VideoFrames(path).get(3))
+    finally:
+        pool.close()

@@ -328,12 +328,20 @@ def finger_cycles(distance_px: npt.NDArray[np.float64]) -> int:
     return transitions // 2
 
 
+#: Decoder threads for a recording at ingest (FFmpeg's frame and slice threads). More than the cores: while ingest's
+#: own thread resizes a frame and the proxy's encoder codes another, the decoder has frames in flight to fill the
+#: cores with (2.7K at 59.94 fps on 2 cores, decode + resize + encode: about 10 % faster than FFmpeg's automatic
+#: count, the decoding alone 2 %). The decoded pictures do not depend on it.
+DECODE_THREADS = 8
+
+
 def _decoded(paths: Sequence[str | Path]) -> Iterator[av.VideoFrame]:
     """Every frame of ``paths`` (one recording's chapter files), in order, one at a time."""
     for path in paths:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
             stream.thread_type = "AUTO"
+            stream.codec_context.thread_count = DECODE_THREADS
             yield from container.decode(stream)
 
 
