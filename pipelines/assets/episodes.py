@@ -6,7 +6,7 @@ from pydantic import Field
 
 from pipelines.defaults import library_default
 from pipelines.metadata import markdown_counts, picture, rows_table, table_metadata
-from pipelines.partitions import scenes_partitions
+from pipelines.partitions import CRITICAL_PATH, scenes_partitions
 from pipelines.resources import UmiData
 
 _CUT, _FILTER, _FEASIBILITY = ("umi_ops.episodes.cut:EpisodeConfig", "umi_ops.episodes.stage:FilterConfig",
@@ -29,7 +29,7 @@ class EpisodesConfig(Config):  # type: ignore[misc]
                          description="Execution speed as a fraction of the demo's (robots.yaml may set it).")
 
 
-@asset(partitions_def=scenes_partitions, group_name="episodes", io_manager_key="parquet_io")
+@asset(partitions_def=scenes_partitions, group_name="episodes", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
 def filtered_episodes(
     context: AssetExecutionContext, config: EpisodesConfig, umi: UmiData, video_timestamps: dict[str, pa.Table],
     gripper_calibration: dict[str, pa.Table], localized_trajectories: dict[str, pa.Table],

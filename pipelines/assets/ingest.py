@@ -6,7 +6,7 @@ import pyarrow as pa
 from dagster import AssetExecutionContext, MetadataValue, Output, asset
 
 from pipelines.metadata import markdown_counts, table_metadata
-from pipelines.partitions import scenes_partitions
+from pipelines.partitions import CRITICAL_PATH, scenes_partitions
 from pipelines.resources import UmiData
 from umi_ops.ingest.registry import scan_raw_videos
 from umi_ops.scenes import look
@@ -16,7 +16,7 @@ from umi_ops.scenes import look
 FOLDER_SIGNATURE = "folder_signature"
 
 
-@asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io")
+@asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
 def raw_videos(context: AssetExecutionContext, umi: UmiData) -> Output[pa.Table]:
     """File registry of one scene's raw videos: path, size, sha256, mtime (inputs are read-only)."""
     scene = context.partition_key
@@ -34,7 +34,7 @@ def raw_videos(context: AssetExecutionContext, umi: UmiData) -> Output[pa.Table]
     })
 
 
-@asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io")
+@asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
 def video_timestamps(
     context: AssetExecutionContext, umi: UmiData, raw_videos: pa.Table
 ) -> Output[dict[str, pa.Table]]:

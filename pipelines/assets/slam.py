@@ -7,7 +7,7 @@ import pyarrow as pa
 from dagster import AssetExecutionContext, MetadataValue, Output, asset
 
 from pipelines.metadata import markdown_counts, picture, relative_path, table_metadata
-from pipelines.partitions import scenes_partitions
+from pipelines.partitions import CRITICAL_PATH, scenes_partitions
 from pipelines.resources import UmiData
 from umi_ops import names
 
@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from umi_ops.slam.stage import SlamConfig
 
 
-@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io")
+@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
 def camera_calibration(context: AssetExecutionContext, umi: UmiData, raw_videos: pa.Table) -> Output[pa.Table]:
     """The scene camera's intrinsics and IMU rotation from a board video in ``<scene>/calibration/``
     (``umi calibrate-camera``), when there is one; otherwise the scene's ``camera_intrinsics.json`` is used."""
@@ -37,7 +37,7 @@ def _slam_config(camera_calibration: pa.Table, umi: UmiData) -> "SlamConfig":
     return SlamConfig(intrinsics=intr, calibration_dir=folder, **umi.workers_kw())
 
 
-@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io")
+@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
 def scene_map(
     context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table], camera_calibration: pa.Table
 ) -> Output[dict[str, pa.Table]]:
@@ -68,7 +68,7 @@ def scene_map(
     })
 
 
-@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io")
+@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
 def localized_trajectories(
     context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table],
     scene_map: dict[str, pa.Table], camera_calibration: pa.Table,

@@ -62,7 +62,9 @@ class MapOptions:
     keyframe_min_tracked: float = 0.6  # ... or when fewer of the keyframe's corners are still tracked
     select_fps: float = 30.0  # keyframes are chosen among frames at about this rate (every 2nd at 59.94 fps)
     max_keyframes: int = 240
-    max_features: int = 2000
+    # SIFT features per keyframe: 1200, not 2000, halves matching and global SfM (HERO9 map 38 -> 30 s, the same phase)
+    # for 0.04 mm (0.99 -> 1.04 mm); localization's refresh frames take their own count (LocalizeOptions.max_features)
+    max_features: int = 1200
     sequential_overlap: int = 12
     retrieval_pairs: int = 5  # per keyframe, extra pairs to similar keyframes far away in time
     min_registered_fraction: float = 0.6
