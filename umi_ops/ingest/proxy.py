@@ -3,10 +3,11 @@
 A UMI user's GoPro records 2704x2028 at 59.94 fps; decoding that is the dominant cost of the whole
 chain on a CPU (about 12 frames/s on two cores). Ingest already decodes every frame once (the tag
 features of :func:`umi_ops.ingest.roles.content_features`); while it does, each frame is resized to
-the *working resolution* (:data:`WORK_WIDTH` wide, the aspect kept) and encoded into a proxy MP4
+the *working resolution* (:data:`WORK_WIDTH` wide, the aspect kept; at most :data:`WORK_FPS` frames a second,
+so every other frame of a 59.94 fps recording) and encoded into a proxy MP4
 that tag detection, mapping, localization, the dataset build and the episode viewer decode instead,
 at a fraction of the cost. A recording split into chapter files (GH01xxxx, GH02xxxx, ...) gets one
-proxy holding all its frames in order, so later stages see one continuous video.
+proxy holding its frames in order, so later stages see one continuous video.
 
 The proxy is written only where it helps: a recording at or below the working resolution in one
 file is read as it is (the default virtual camera's 640x480: no extra work, no extra file).
