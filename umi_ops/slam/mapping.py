@@ -40,7 +40,7 @@ from umi_ops.artifacts import make_temp_dir, temp_prefix
 from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.config import TagConfig
 from umi_ops.markers.detect import TagDetector
-from umi_ops.slam.features import Features, SiftExtractor, frame_count, frame_stride, frames_at, iter_frames
+from umi_ops.slam.features import Features, SiftExtractor, frame_stride, iter_frames
 
 __all__ = [
     "Keyframe", "MapOptions", "MappingError", "SceneMap", "build_map", "colmap_camera", "load_map", "save_map",
@@ -75,6 +75,7 @@ class MapOptions:
     match_threads: int = 1  # with more, pairs reach the database in thread order and the SfM result varies
     ba_global_ratio: float = 1.1  # COLMAP's global bundle adjustment each time the model grows this much
     extension_keyframes: int = 12
+    extension_select_fps: float = 10.0  # a demo's keyframes are chosen among frames at about this rate
     mapper: str = "global"  # COLMAP's global SfM (GLOMAP), or "incremental"
     # Global SfM's refinement (GLOMAP's defaults: 3 bundle adjustment rounds, then a retriangulation): one round
     # saves about 13 s of 65 on the HERO9 map; the default session's error goes from 1.04 to 1.11 mm. Without the
@@ -383,17 +384,13 @@ def build_map(
         return select_keyframes(iter_frames(path, stride, step), extractor, detector, video_id, opts)
 
     def extend(video: MapVideo) -> list[Keyframe]:
-        # "map as initialization": a demo's views join the map, evenly spread over its frames (no motion search:
-        # the map takes only a few of a demo's frames, and they are matched to the rest by retrieval)
+        # "map as initialization": a demo's views join the map, chosen by motion as the mapping video's are but among
+        # fewer frames (the map keeps only a few of a demo's keyframes), then thinned out evenly
         video_id, path, step = _unpack(video)
-        n = frame_count(path)
-        if n <= 0:  # the container does not say how many frames it holds: choose by motion, then thin out
-            kfs = select(video)
-            k = min(len(kfs), opts.extension_keyframes)
-            return [kfs[int(i * len(kfs) / k)] for i in range(k)]
-        k = min(n, opts.extension_keyframes)
-        return [Keyframe(video_id, i * step, gray, None, None) for i, gray in
-                frames_at(path, (int((j + 0.5) * n / k) for j in range(k)))]
+        stride = frame_stride(path, opts.extension_select_fps) * step
+        kfs = select_keyframes(iter_frames(path, stride, step), extractor, detector, video_id, opts)
+        k = min(len(kfs), opts.extension_keyframes)
+        return [kfs[int(i * len(kfs) / k)] for i in range(k)]
 
     # Videos side by side (OpenCV and the decoder let go of Python's lock); each video's keyframes as alone.
     with ThreadPoolExecutor(max_workers=max(1, opts.workers)) as ex:
