@@ -13,7 +13,7 @@ import pytest
 
 from umi_ops.datasets.frames import FramePool, VideoFrames
 from umi_ops.ingest.proxy import ProxyWriter, proxy_step, shrink, work_size, work_stride
-from umi_ops.slam.features import frames_at, iter_frames
+from umi_ops.slam.features import iter_frames
 
 
 def _frame(img: np.ndarray, fmt: str = "yuv420p") -> av.VideoFrame:
@@ -69,7 +69,6 @@ def test_a_59_94_fps_recording_gets_a_30_fps_proxy_of_its_even_frames(tmp_path: 
     assert [k for k, _ in iter_frames(path, 4, 2)] == [0, 4, 8]
     with pytest.raises(ValueError, match="multiple of step"):
         next(iter_frames(path, 3, 2))
-    assert [k for k, _ in frames_at(path, [4, 1])] == [1, 4]  # frames_at takes the file's own indices
     pool = FramePool({"v": path}, steps={"v": 2})
     try:
         np.testing.assert_array_equal(pool.get("v", 6), VideoFrames(path).get(3))

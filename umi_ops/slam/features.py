@@ -10,7 +10,7 @@ thresholds keep their meaning.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,9 +23,7 @@ from umi_ops.camera.fisheye import FisheyeIntrinsics
 from umi_ops.markers.detect import iter_gray_frames
 from umi_ops.numeric import rate_stride
 
-__all__ = [
-    "Features", "SiftExtractor", "frame_count", "frame_stride", "frames_at", "image_mask", "iter_frames", "learn_static_mask",
-]
+__all__ = ["Features", "SiftExtractor", "frame_stride", "image_mask", "iter_frames", "learn_static_mask"]
 
 U8 = NDArray[np.uint8]
 F32 = NDArray[np.float32]
@@ -100,30 +98,6 @@ def iter_frames(path: Path | str, stride: int = 1, step: int = 1) -> Iterator[tu
         raise ValueError(f"stride must be a positive multiple of step, got stride {stride}, step {step}")
     for i, gray in enumerate(iter_gray_frames(Path(path), stride // step)):
         yield i * stride, gray
-
-
-def frames_at(path: Path | str, wanted: Iterable[int]) -> Iterator[tuple[int, U8]]:
-    """``(frame_idx, gray)`` of the frames of the video at ``path`` whose index is in ``wanted``, in order (every
-    frame up to the last wanted one is decoded, only those are converted)."""
-    todo = sorted({int(i) for i in wanted})
-    if not todo:
-        return
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        j = 0
-        for k, frame in enumerate(container.decode(stream)):
-            if k == todo[j]:
-                yield k, np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
-                j += 1
-                if j == len(todo):
-                    return
-
-
-def frame_count(path: Path | str) -> int:
-    """The number of frames the container of the video at ``path`` says it holds (0: it does not say)."""
-    with av.open(str(path)) as container:
-        return int(container.streams.video[0].frames or 0)
 
 
 def frame_stride(path: Path | str, max_fps: float) -> int:
