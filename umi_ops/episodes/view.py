@@ -201,9 +201,10 @@ def render_html(v: EpisodeView, frame_width: int = FRAME_WIDTH_PX) -> str:
             if path is None or not Path(path).exists():
                 continue
             step = v.video_steps.get(vid, 1)  # the file holds every step-th frame of the recording
-            got = _frames(Path(path), [round(int(st[i]["frame_idx"]) / step) for i in idx], frame_width)
+            in_file = {i: round(int(st[i]["frame_idx"]) / step) for i in idx}
+            got = _frames(Path(path), list(in_file.values()), frame_width)
             for i in idx:
-                uris[i] = got.get(round(int(st[i]["frame_idx"]) / step))
+                uris[i] = got.get(in_file[i])
         frames[r] = uris
     facts = [("scene", str(ep["scene"])), ("videos", str(ep["video_ids"])),
              ("duration", f"{float(ep['duration_s'] or 0):.1f} s, {ep['n_steps']} steps"), *_verdict(ep)]

@@ -62,8 +62,9 @@ class MapOptions:
     keyframe_min_tracked: float = 0.6  # ... or when fewer of the keyframe's corners are still tracked
     select_fps: float = 30.0  # keyframes are chosen among frames at about this rate (every 2nd at 59.94 fps)
     max_keyframes: int = 240
-    # SIFT features per keyframe: 1200, not 2000, halves matching and global SfM (HERO9 map 38 -> 30 s, the same phase)
-    # for 0.04 mm (0.99 -> 1.04 mm); localization's refresh frames take their own count (LocalizeOptions.max_features)
+    # SIFT features per keyframe: 1200, not 2000, shortens matching and global SfM (HERO9 map 38 -> 30 s, the same
+    # phase, for 0.99 -> 1.04 mm, measured with the demos' map keyframes spread evenly); localization's refresh frames
+    # take their own count (LocalizeOptions.max_features)
     max_features: int = 1200
     sequential_overlap: int = 12
     retrieval_pairs: int = 5  # per keyframe, extra pairs to similar keyframes far away in time
@@ -378,29 +379,24 @@ def build_map(
     extractor = SiftExtractor(mask, max_features=opts.max_features)
     detector = TagDetector(intr, tags)
     keyframes: list[Keyframe] = []
-    def select(video: MapVideo) -> list[Keyframe]:
+    def select(video: MapVideo, fps: float) -> list[Keyframe]:
         video_id, path, step = _unpack(video)
-        stride = frame_stride(path, opts.select_fps) * step  # the file's own rate, in the recording's frames
+        stride = frame_stride(path, fps) * step  # the file's own rate, in the recording's frames
         return select_keyframes(iter_frames(path, stride, step), extractor, detector, video_id, opts)
 
-    def extend(video: MapVideo) -> list[Keyframe]:
-        # "map as initialization": a demo's views join the map, chosen by motion as the mapping video's are but among
-        # fewer frames (the map keeps only a few of a demo's keyframes), then thinned out evenly
-        video_id, path, step = _unpack(video)
-        stride = frame_stride(path, opts.extension_select_fps) * step
-        kfs = select_keyframes(iter_frames(path, stride, step), extractor, detector, video_id, opts)
-        k = min(len(kfs), opts.extension_keyframes)
-        return [kfs[int(i * len(kfs) / k)] for i in range(k)]
-
-    # Videos side by side (OpenCV and the decoder let go of Python's lock); each video's keyframes as alone.
+    # Videos side by side (OpenCV and the decoder let go of Python's lock); each video's keyframes as alone. A demo's
+    # views join the map ("map as initialization"), chosen by motion as the mapping video's are but among fewer frames
+    # (the map keeps only a few of a demo's keyframes).
+    jobs = [(v, opts.select_fps) for v in mapping_videos] + [(v, opts.extension_select_fps) for v in extension_videos]
     with ThreadPoolExecutor(max_workers=max(1, opts.workers)) as ex:
-        found = list(ex.map(lambda job: job[0](job[1]),
-                            [*((select, v) for v in mapping_videos), *((extend, v) for v in extension_videos)]))
+        found = list(ex.map(lambda job: select(*job), jobs))
     selected, extended = found[:len(mapping_videos)], found[len(mapping_videos):]
     for (video_id, *_), kfs in zip(mapping_videos, selected, strict=True):
         say(f"{video_id}: {len(kfs)} keyframes")
         keyframes.extend(kfs)
     for (video_id, *_), kfs in zip(extension_videos, extended, strict=True):
+        if len(kfs) > opts.extension_keyframes:  # thinned out evenly
+            kfs = [kfs[int(i * len(kfs) / opts.extension_keyframes)] for i in range(opts.extension_keyframes)]
         say(f"{video_id}: {len(kfs)} keyframes extend the map")
         keyframes.extend(kfs)
     if len(keyframes) > opts.max_keyframes:
