@@ -13,7 +13,6 @@ from pipelines.assets.ingest import raw_videos, video_timestamps
 from pipelines.assets.markers import gripper_calibration, tag_detections
 from pipelines.assets.slam import camera_calibration, localized_trajectories, scene_map
 from pipelines.assets.training import trained_checkpoint
-from pipelines.checks import CHECKS
 from pipelines.io import ParquetIOManager
 from pipelines.jobs import catalog_job, dataset_job, evaluation_job, scene_job, scene_job_dask, training_job
 from pipelines.resources import UmiData
@@ -23,7 +22,6 @@ defs = Definitions(
     assets=[raw_videos, video_timestamps, tag_detections, gripper_calibration, camera_calibration, scene_map,
             localized_trajectories, filtered_episodes, episode_catalog, training_dataset, trained_checkpoint,
             policy_evaluation],
-    asset_checks=CHECKS,
     jobs=[scene_job, scene_job_dask, catalog_job, dataset_job, training_job, evaluation_job],
     sensors=[scene_folder_sensor, catalog_after_scene_run, dataset_automation],
     resources={"umi": UmiData(), "parquet_io": ParquetIOManager()},

@@ -170,11 +170,13 @@ def watching(instance: DagsterInstance, run_id: str, label: str, say: Say | None
 DASK_JOB = "scene_job_dask"
 
 
+#: the module and attribute holding the Definitions, as runs out of this process name them to Dagster
+REPOSITORY = ("pipelines.definitions", "defs")
 #: ``umi run --executor``: how a scene's steps run (:func:`resolve_executor`)
 EXECUTORS = ("auto", "in-process", "multiprocess")
 #: modules the multiprocess executor's fork server imports once, so that each step's process starts without them
 PRELOAD = ["pipelines.definitions", "umi_ops.ingest.videos", "umi_ops.markers.stage", "umi_ops.slam.stage",
-           "umi_ops.episodes.stage"]
+           "umi_ops.episodes.stage", "pipelines.forkserver"]
 
 
 def resolve_executor(executor: str, scene_dir: Path) -> str:
@@ -217,7 +219,7 @@ def _run_scene_job(scene: str, instance: DagsterInstance, run_config: dict[str, 
     from dagster import execute_job
     from dagster._core.definitions.reconstruct import ReconstructableRepository
 
-    repo = ReconstructableRepository.for_module("pipelines.definitions", "defs")
+    repo = ReconstructableRepository.for_module(*REPOSITORY)
     tags = {"dagster/partition": scene, REQUEST_TAG: run_id}
     if scheduler is None:
         cfg = {**run_config, "execution": {"config": {"multiprocess": {

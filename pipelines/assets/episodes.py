@@ -1,9 +1,12 @@
 """``filtered_episodes``: per scene, episodes and steps, and kinematic feasibility per robot model."""
 
+from collections.abc import Iterator
+
 import pyarrow as pa
-from dagster import AssetExecutionContext, Config, Output, asset
+from dagster import AssetCheckResult, AssetExecutionContext, Config, Output, asset
 from pydantic import Field
 
+from pipelines import checks
 from pipelines.defaults import library_default
 from pipelines.metadata import markdown_counts, picture, rows_table, table_metadata
 from pipelines.partitions import CRITICAL_PATH, scenes_partitions
@@ -29,11 +32,12 @@ class EpisodesConfig(Config):  # type: ignore[misc]
                          description="Execution speed as a fraction of the demo's (robots.yaml may set it).")
 
 
-@asset(partitions_def=scenes_partitions, group_name="episodes", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
+@asset(partitions_def=scenes_partitions, group_name="episodes", io_manager_key="parquet_io", op_tags=CRITICAL_PATH,
+       check_specs=checks.specs("filtered_episodes"))
 def filtered_episodes(
     context: AssetExecutionContext, config: EpisodesConfig, umi: UmiData, video_timestamps: dict[str, pa.Table],
     gripper_calibration: dict[str, pa.Table], localized_trajectories: dict[str, pa.Table],
-) -> Output[dict[str, pa.Table]]:
+) -> Iterator[Output[dict[str, pa.Table]] | AssetCheckResult]:
     """Demos cut into episodes and steps; each valid episode checked per robot model for reach, joint
     limits, self/table collision and joint speed (``feasible_<robot>``), every rejection with its reason."""
     from umi_ops.episodes.cut import EpisodeConfig
@@ -63,7 +67,7 @@ def filtered_episodes(
     facts += [(f"feasible for {r}", str(sum(bool(e[f"feasible_{r}"]) for e in valid))) for r in cfg.robots]
     picture_path = episodes_picture(scene, out, localized_trajectories["trajectories"],
                                umi.path / "artifacts" / "pictures" / f"{scene}_episodes.png")
-    return Output(out, metadata={
+    yield Output(out, metadata={
         **table_metadata("episodes", out["episodes"]),
         **table_metadata("steps", out["steps"]),
         **table_metadata("feasibility", out["feasibility"]),
@@ -80,3 +84,4 @@ def filtered_episodes(
         } for e in eps]),
         **picture("preview", picture_path, umi.path),
     })
+    yield from checks.results("filtered_episodes", scene, video_timestamps=video_timestamps, filtered_episodes=out)

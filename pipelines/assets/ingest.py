@@ -1,10 +1,12 @@
 """Ingest assets: ``raw_videos`` (file registry) and ``video_timestamps`` (videos, frames, imu)."""
 
 from collections import Counter
+from collections.abc import Iterator
 
 import pyarrow as pa
-from dagster import AssetExecutionContext, MetadataValue, Output, asset
+from dagster import AssetCheckResult, AssetExecutionContext, MetadataValue, Output, asset
 
+from pipelines import checks
 from pipelines.metadata import markdown_counts, table_metadata
 from pipelines.partitions import CRITICAL_PATH, scenes_partitions
 from pipelines.resources import UmiData
@@ -16,15 +18,16 @@ from umi_ops.scenes import look
 FOLDER_SIGNATURE = "folder_signature"
 
 
-@asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
-def raw_videos(context: AssetExecutionContext, umi: UmiData) -> Output[pa.Table]:
+@asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io", op_tags=CRITICAL_PATH,
+       check_specs=checks.specs("raw_videos"))
+def raw_videos(context: AssetExecutionContext, umi: UmiData) -> Iterator[Output[pa.Table] | AssetCheckResult]:
     """File registry of one scene's raw videos: path, size, sha256, mtime (inputs are read-only)."""
     scene = context.partition_key
     signature = look(umi.path, scene).signature
     table = scan_raw_videos(umi.scene_dir(scene))
     n_err = sum(e is not None for e in table.column("error").to_pylist())
     context.log.info(f"{scene}: {table.num_rows} video files, {n_err} unreadable")
-    return Output(table, metadata={
+    yield Output(table, metadata={
         **table_metadata("raw_videos", table),
         "dagster/row_count": table.num_rows,
         "unreadable": n_err,
@@ -32,12 +35,14 @@ def raw_videos(context: AssetExecutionContext, umi: UmiData) -> Output[pa.Table]
         "scene": scene,
         FOLDER_SIGNATURE: signature or "",
     })
+    yield from checks.results("raw_videos", scene, raw_videos=table)
 
 
-@asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
+@asset(partitions_def=scenes_partitions, group_name="ingest", io_manager_key="parquet_io", op_tags=CRITICAL_PATH,
+       check_specs=checks.specs("video_timestamps"))
 def video_timestamps(
     context: AssetExecutionContext, umi: UmiData, raw_videos: pa.Table
-) -> Output[dict[str, pa.Table]]:
+) -> Iterator[Output[dict[str, pa.Table]] | AssetCheckResult]:
     """Per video: camera serial/model, frame times, IMU in the camera frame, role, gripper, pairing."""
     from umi_ops.ingest.roles import load_manifest
     from umi_ops.ingest.videos import ingest_scene
@@ -62,8 +67,9 @@ def video_timestamps(
         [(str(r), s, str(n)) for (r, s), n in sorted(roles.items(), key=lambda kv: (str(kv[0][0]), kv[0][1]))],
         ("role", "status", "videos"),
     )
-    return Output(
-        {"videos": videos, "frames": result.frames, "imu": result.imu},
+    out = {"videos": videos, "frames": result.frames, "imu": result.imu}
+    yield Output(
+        out,
         metadata={
             **table_metadata("videos", videos),
             **table_metadata("frames", result.frames),
@@ -73,3 +79,4 @@ def video_timestamps(
             "errors": MetadataValue.int(sum(s != "ok" for s in videos.column("status").to_pylist())),
         },
     )
+    yield from checks.results("video_timestamps", scene, raw_videos=raw_videos, video_timestamps=out)

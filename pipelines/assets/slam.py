@@ -1,11 +1,13 @@
 """SLAM assets: ``scene_map`` (metric map from the mapping video) and ``localized_trajectories``
 (every demo frame in the map's world frame, visual-inertial)."""
 
+from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 import pyarrow as pa
-from dagster import AssetExecutionContext, MetadataValue, Output, asset
+from dagster import AssetCheckResult, AssetExecutionContext, MetadataValue, Output, asset
 
+from pipelines import checks
 from pipelines.metadata import markdown_counts, picture, relative_path, table_metadata
 from pipelines.partitions import CRITICAL_PATH, scenes_partitions
 from pipelines.resources import UmiData
@@ -37,10 +39,11 @@ def _slam_config(camera_calibration: pa.Table, umi: UmiData) -> "SlamConfig":
     return SlamConfig(intrinsics=intr, calibration_dir=folder, **umi.workers_kw())
 
 
-@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
+@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io", op_tags=CRITICAL_PATH,
+       check_specs=checks.specs("scene_map"))
 def scene_map(
     context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table], camera_calibration: pa.Table
-) -> Output[dict[str, pa.Table]]:
+) -> Iterator[Output[dict[str, pa.Table]] | AssetCheckResult]:
     """COLMAP map of the scene from its mapping video, in the table tag's metric world frame."""
     from umi_ops.slam.stage import map_scene
 
@@ -59,20 +62,22 @@ def scene_map(
                          f"{s['reprojection_px']:.2f} px, gravity angle {s['gravity_angle_deg']}")
     facts = [(k, str(s[k])) for k in ("status", "reason", "n_keyframes", "n_registered", "n_points", "reprojection_px",
                                       "tag_views", "tag_reprojection_px", "gravity_angle_deg")]
-    return Output(out, metadata={
+    yield Output(out, metadata={
         **table_metadata("map_summary", out["map_summary"]),
         **table_metadata("keyframes", out["keyframes"]),
         "status": s["status"], "reason": s["reason"] or "",
         "map_dir": MetadataValue.path(relative_path(map_dir, umi.path)),
         "summary": markdown_counts(f"scene {scene}: map", facts, ("fact", "value")),
     })
+    yield from checks.results("scene_map", scene, scene_map=out)
 
 
-@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io", op_tags=CRITICAL_PATH)
+@asset(partitions_def=scenes_partitions, group_name="slam", io_manager_key="parquet_io", op_tags=CRITICAL_PATH,
+       check_specs=checks.specs("localized_trajectories"))
 def localized_trajectories(
     context: AssetExecutionContext, umi: UmiData, video_timestamps: dict[str, pa.Table],
     scene_map: dict[str, pa.Table], camera_calibration: pa.Table,
-) -> Output[dict[str, pa.Table]]:
+) -> Iterator[Output[dict[str, pa.Table]] | AssetCheckResult]:
     """Every demo frame's camera and TCP pose in the world frame, with its state (tracked/inertial/lost)."""
     from umi_ops.slam.stage import localize_scene, scene_pictures
 
@@ -100,4 +105,5 @@ def localized_trajectories(
     }
     for name, p in pictures.items():
         meta.update(picture(f"{name}_preview", p, umi.path))
-    return Output(out, metadata=meta)
+    yield Output(out, metadata=meta)
+    yield from checks.results("localized_trajectories", scene, localized_trajectories=out)
