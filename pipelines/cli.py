@@ -55,8 +55,11 @@ def run(
             typer.echo(f"error: {r / 'sessions' / scene / 'raw_videos'} does not exist", err=True)
             raise typer.Exit(2)
         scenes = [scene]
-    from pipelines.run import instance_for
+    from pipelines.run import EXECUTORS, instance_for, resolve_executor, start_fork_server
 
+    if scenes and scheduler is None and not all_scenes and executor in EXECUTORS and \
+            resolve_executor(executor, r / "sessions" / scenes[0]) == "multiprocess":
+        start_fork_server()  # while the instance opens and the run is created
     instance = instance_for(r)
     if all_scenes and not in_process and scheduler is None:
         raise typer.Exit(_run_queued(instance, scenes, r, wait))

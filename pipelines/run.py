@@ -179,6 +179,18 @@ PRELOAD = ["pipelines.definitions", "umi_ops.ingest.videos", "umi_ops.markers.st
            "umi_ops.episodes.stage", "pipelines.forkserver"]
 
 
+def start_fork_server() -> None:
+    """Start the multiprocess executor's fork server now, in the background, importing :data:`PRELOAD` (about
+    2 s of one core): ``umi run`` calls it before it opens the Dagster instance and creates the run, so that the
+    server is up when the first step forks from it (Dagster asks for the same server and preload; a server that
+    runs is reused as it is)."""
+    import multiprocessing as mp
+    from multiprocessing import forkserver
+
+    mp.get_context("forkserver").set_forkserver_preload(PRELOAD)
+    threading.Thread(target=forkserver.ensure_running, name="fork server", daemon=True).start()
+
+
 def resolve_executor(executor: str, scene_dir: Path) -> str:
     """``in-process`` or ``multiprocess`` for ``executor`` (one of :data:`EXECUTORS`). ``auto``: ``multiprocess``
     when a recording of the scene is above the working resolution (real GoPro footage, read through proxies):

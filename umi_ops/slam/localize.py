@@ -54,8 +54,11 @@ class LocalizeOptions:
     follow_fraction: float = 0.9
     klt_window: int = 15  # KLT window (px) and pyramid levels above the image
     klt_levels: int = 3
-    track_fps: float = 30.0  # the front end looks at about this many frames a second (every 2nd at 59.94 fps);
-    # the inertial smoother carries the pose across the frames between (0: every frame)
+    # The front end looks at about this many frames a second (every 4th at 59.94 fps, every 2nd at 29.97); the
+    # inertial smoother carries the pose across the frames between (0: every frame). Measured against 30: the
+    # localization's CPU time -35 % on the HERO9 session (1.26 -> 1.36 mm, 0.118 -> 0.121 deg) and -50 % on the
+    # default one (0.90 -> 1.08 mm); refreshing the SIFT matches as often in time as at 30 did not win it back.
+    track_fps: float = 15.0
 
     def stride(self, fps: float) -> int:
         """Every how many frames of a ``fps`` video the front end looks at one (:attr:`track_fps`)."""

@@ -75,7 +75,9 @@ class MapOptions:
     workers: int = 2  # videos (keyframe selection) and keyframes (features) side by side in threads (the stage's workers)
     match_threads: int = 1  # with more, pairs reach the database in thread order and the SfM result varies
     ba_global_ratio: float = 1.1  # COLMAP's global bundle adjustment each time the model grows this much
-    extension_keyframes: int = 12
+    # Keyframes of each demo that extend the map: 8 rather than 12, a sixth fewer keyframes to describe, match and
+    # solve (HERO9 session: map 29.4 -> 21.7 s, 1.26 -> 1.22 mm; default session 1.07 mm with track_fps 15).
+    extension_keyframes: int = 8
     extension_select_fps: float = 10.0  # a demo's keyframes are chosen among frames at about this rate
     mapper: str = "global"  # COLMAP's global SfM (GLOMAP), or "incremental"
     # Global SfM's refinement (GLOMAP's defaults: 3 bundle adjustment rounds, then a retriangulation): one round

@@ -10,7 +10,7 @@ graph is solved again.
 States (docs/DESIGN.md section 5, ``trajectories.state``):
 
 - ``tracked``: the frame has an accepted visual pose, or lies between two frames that do and that the front
-  end looked at one after the other (at 59.94 fps it looks at every other frame, see ``LocalizeOptions.track_fps``);
+  end looked at one after the other (it looks at about 15 frames a second, see ``LocalizeOptions.track_fps``);
 - ``inertial``: no visual pose, but the frame lies in a gap between tracked frames of at most
   ``max_bridge_s`` seconds, or within ``max_edge_s`` of the first/last tracked frame (the IMU
   carries the pose there);
