@@ -230,3 +230,15 @@ def test_bimanual_default_placements_mirror_in_x() -> None:
     assert np.allclose(mirror @ T_r[:, 3], T_l[:, 3]) and np.allclose((mirror @ T_r)[:3, 2], T_l[:3, 2])
     with pytest.raises(ValueError, match="arm must be"):
         default_placement("ur5e", arm=2, n_arms=2)
+
+
+@pytest.mark.parametrize("name", ROBOT_NAMES)
+def test_joint_limits_read_without_compiling_are_the_compiled_models(name: str) -> None:
+    from umi_ops.kinematics.robots import _LOADERS
+
+    spec = robot_spec(name)
+    model = _LOADERS[name]().compile()
+    for j, lo, hi in zip(spec.joint_names, spec.q_min, spec.q_max, strict=True):
+        assert bool(model.jnt_limited[model.joint(j).id]), j
+        assert (lo, hi) == tuple(float(v) for v in model.joint(j).range), j
+        assert lo < hi, j

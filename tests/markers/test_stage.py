@@ -31,10 +31,11 @@ def test_scene_calibration_and_demo_widths(marker_session, staged) -> None:
     demo = next(r for r in res.videos.to_pylist() if r["role"] == "demo")
     assert w.num_rows == demo["n_frames"]
     gt = pq.read_table(marker_session.gt_path("demo"))
-    measured = pc.equal(w["width_state"], "measured").to_numpy(zero_copy_only=False)
-    err = np.abs(w["gripper_width"].to_numpy(zero_copy_only=False)[measured] -
-                 gt["gripper_width"].to_numpy()[measured])
-    assert measured.mean() > 0.9 and err.mean() < 0.0015
+    state = w["width_state"].to_numpy(zero_copy_only=False)
+    measured = state == "measured"
+    known = measured | (state == "interpolated")  # tags are searched in every other frame at 29.97 fps (TAG_FPS)
+    err = np.abs(w["gripper_width"].to_numpy(zero_copy_only=False)[known] - gt["gripper_width"].to_numpy()[known])
+    assert 0.4 < measured.mean() < 0.6 and known.mean() > 0.9 and err.mean() < 0.0015
 
 
 def test_no_calibration_video_falls_back_to_an_earlier_scene(staged) -> None:

@@ -253,12 +253,13 @@ _FR3_V = (2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26)
 _FR3_A = (10.0,) * 7
 
 
-@cache
-@cache  # compiling the model takes about a second; every simulated episode asks
+@cache  # every simulated episode and feasibility check asks
 def _model_limits(name: str, joints: tuple[str, ...]) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    model = _LOADERS[name]().compile()
-    lo = tuple(float(model.joint(j).range[0]) for j in joints)
-    hi = tuple(float(model.joint(j).range[1]) for j in joints)
+    """The joints' position limits as the model states them: read from its parsed spec (default classes are
+    applied when the XML is parsed, so these are the compiled model's ranges), without compiling it (0.7 s)."""
+    spec = _LOADERS[name]()
+    lo = tuple(float(spec.joint(j).range[0]) for j in joints)
+    hi = tuple(float(spec.joint(j).range[1]) for j in joints)
     return lo, hi
 
 

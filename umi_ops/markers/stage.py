@@ -2,8 +2,8 @@
 
 What the Dagster assets ``tag_detections`` and ``gripper_calibration`` call (one function
 each). Videos are processed in parallel (one process per video, ``workers`` at a time).
-Tags are searched for at about :data:`TAG_FPS` frames a second (:func:`tag_stride`): every frame of a
-29.97 fps video, every other frame at 59.94 fps (the widths of the frames between are interpolated in time,
+Tags are searched for at about :data:`TAG_FPS` frames a second (:func:`tag_stride`): every other frame of a
+29.97 fps video, every 4th at 59.94 fps (the widths of the frames between are interpolated in time,
 ``width_state`` ``interpolated``); the mapping video at :data:`MAPPING_TAG_FPS` (its tags only serve the map's
 scale and the gravity check).
 """
@@ -35,8 +35,10 @@ from umi_ops.markers.width import (
 )
 from umi_ops.numeric import rate_stride
 
-#: Frames a second searched for tags in a demo or calibration video (every other frame of a 59.94 fps video).
-TAG_FPS = 30.0
+#: Frames a second searched for tags in a demo or calibration video (every 4th frame at 59.94 fps, every 2nd at
+#: 29.97). Measured against 30 (``gripper_widths`` against ground truth, measured and interpolated frames alike):
+#: HERO9 session 1.22 -> 1.22 mm, default session 0.95 -> 0.92 mm, for 43 % less CPU in the tag search.
+TAG_FPS = 15.0
 #: ... in a mapping video (every 3rd frame at 29.97 fps).
 MAPPING_TAG_FPS = 10.0
 
