@@ -38,7 +38,7 @@ from pathlib import Path
 import av
 import psutil
 
-from umi_ops.ingest.roles import DECODE_THREADS
+from umi_ops.ingest.decode import DECODE_THREADS
 from umi_ops.sim.session import CAMERAS, SynthConfig, synthesize
 
 REPO = Path(__file__).resolve().parents[1]

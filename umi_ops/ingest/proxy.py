@@ -142,13 +142,21 @@ class ProxyWriter:
             while self._queue.get() is not None:  # let the producer finish
                 pass
 
-    def add(self, frame: av.VideoFrame, gray: bool = True) -> NDArray[np.uint8] | None:
-        """Take the recording's next frame: encode it when the proxy keeps it (every ``step``-th), and return its
-        working-resolution gray image (H, W) uint8 (None when not ``gray`` or not kept)."""
+    def add(self, frame: av.VideoFrame, gray: bool = True, index: int | None = None) -> NDArray[np.uint8] | None:
+        """Take a frame of the recording, ``index`` (its frame number; None: the one after the last given): encode
+        it when the proxy keeps it (every ``step``-th), and return its working-resolution gray image (H, W) uint8
+        (None when not ``gray`` or not kept). Frames come in order; ones the proxy does not keep may be left out
+        (:func:`umi_ops.ingest.decode.recording_frames` does not decode them)."""
         assert self._container is not None and self._stream is not None, "use ProxyWriter as a context manager"
-        self.seen += 1
-        if (self.seen - 1) % self.step:
+        k = self.seen if index is None else int(index)
+        if k < self.seen:
+            raise ValueError(f"{self.path.name}: frame {k} given after frame {self.seen - 1}")
+        self.seen = k + 1
+        if k % self.step:
             return None
+        if k // self.step != self.n:
+            raise ValueError(f"{self.path.name}: frame {k} given, but the proxy's frame {self.n} (the recording's "
+                             f"frame {self.n * self.step}) was not")
         small = shrink(frame, self.width, self.height)
         small.pts = self.n
         small.time_base = 1 / self.fps

@@ -80,18 +80,18 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import av
 import cv2
 import numpy as np
 import numpy.typing as npt
 import yaml
 
 from umi_ops.config import TagConfig
+from umi_ops.ingest.decode import Decoded, recording_frames
 from umi_ops.ingest.proxy import ProxyWriter, work_stride
 
 __all__ = [
@@ -328,23 +328,6 @@ def finger_cycles(distance_px: npt.NDArray[np.float64]) -> int:
     return transitions // 2
 
 
-#: Decoder threads for a recording at ingest (FFmpeg's frame and slice threads). More than the cores: while ingest's
-#: own thread resizes a frame and the proxy's encoder codes another, the decoder has frames in flight to fill the
-#: cores with (2.7K at 59.94 fps on 2 cores, decode + resize + encode: about 10 % faster than FFmpeg's automatic
-#: count, the decoding alone 2 %). The decoded pictures do not depend on it.
-DECODE_THREADS = 8
-
-
-def _decoded(paths: Sequence[str | Path]) -> Iterator[av.VideoFrame]:
-    """Every frame of ``paths`` (one recording's chapter files), in order, one at a time."""
-    for path in paths:
-        with av.open(str(path)) as container:
-            stream = container.streams.video[0]
-            stream.thread_type = "AUTO"
-            stream.codec_context.thread_count = DECODE_THREADS
-            yield from container.decode(stream)
-
-
 def sample_step(fps: float, n_frames: int) -> int:
     """Keep every k-th frame: about SAMPLES_PER_S per second, at least MIN_SAMPLES per video."""
     by_rate = max(1, round(fps / SAMPLES_PER_S)) if fps > 0 else 1
@@ -380,12 +363,12 @@ def content_features(
     table_frames = 0
     n_sampled = 0
     distances: list[list[float]] = [[] for _ in range(n_pairs)]
-    n_decoded = 0
     other_frames: Counter[int] = Counter()
     paths = [path] if isinstance(path, (str, Path)) else list(path)
-    for i, frame in enumerate(_decoded(paths)):
-        n_decoded += 1
-        small = proxy.add(frame, gray=i % step == 0) if proxy is not None else None
+    counts = Decoded()
+    # frames the proxy does not keep and no other frame is predicted from are not decoded (umi_ops.ingest.decode)
+    for i, frame in recording_frames(paths, keep_every=proxy.step if proxy is not None else 1, stats=counts):
+        small = proxy.add(frame, gray=i % step == 0, index=i) if proxy is not None else None
         if i % step:
             continue
         gray = small if small is not None else np.asarray(frame.to_ndarray(format="gray"), dtype=np.uint8)
@@ -411,7 +394,7 @@ def content_features(
             float(np.linalg.norm(gyro_xyz, axis=1).mean()) if gyro_xyz is not None and len(gyro_xyz) else None
         ),
         duration_s=duration_s,
-        n_decoded=n_decoded,
+        n_decoded=counts.decoded + counts.skipped,
         other_tag_frames=tuple(sorted(other_frames.items())),
     )
 
