@@ -60,13 +60,17 @@ class MappingError(RuntimeError):
 class MapOptions:
     keyframe_flow_px: float = 0.02  # new keyframe after this median flow (fraction of image width)
     keyframe_min_tracked: float = 0.6  # ... or when fewer of the keyframe's corners are still tracked
-    select_fps: float = 30.0  # keyframes are chosen among frames at about this rate (every 2nd at 59.94 fps)
+    # Keyframes are chosen among frames at about this rate (every 4th at 59.94 fps, every 2nd at 29.97): the KLT
+    # motion search over half the frames of 30; HERO9 session 1.33 -> 1.41 mm (the same ingest and localization).
+    select_fps: float = 15.0
     max_keyframes: int = 240
     # SIFT features per keyframe: 1200, not 2000, shortens matching and global SfM (HERO9 map 38 -> 30 s, the same
     # phase, for 0.99 -> 1.04 mm, measured with the demos' map keyframes spread evenly); localization's refresh frames
     # take their own count (LocalizeOptions.max_features)
     max_features: int = 1200
-    sequential_overlap: int = 12
+    # Each keyframe is matched with the next 8 (and the quadratic ones beyond, and retrieval pairs): a third fewer
+    # pairs than 12, the HERO9 session's error unchanged (1.41 mm both).
+    sequential_overlap: int = 8
     retrieval_pairs: int = 5  # per keyframe, extra pairs to similar keyframes far away in time
     min_registered_fraction: float = 0.6
     min_tag_views: int = 2
