@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/fidelity_speed.py [--root DIR] [--demos 4] [--seed 7] [--reuse]
-        [--camera hero9] [--work-width 640] [--executor auto] [--repeat 1]
+        [--camera hero9] [--work-width 640] [--executor auto] [--repeat 1] [--decode-every-frame]
 
 Synthesizes (unless ``--reuse`` finds it in ``--root``) a ``cup_arrangement`` session with the
 ``hero9`` virtual camera (2704x2028 at 59.94 fps, 60 Mbit/s H.264, rolling shutter): mapping,
@@ -130,6 +130,9 @@ def main() -> int:
                     help="working resolution (px wide) of the proxies (default: umi_ops.ingest.proxy.WORK_WIDTH)")
     ap.add_argument("--executor", default="auto", choices=["auto", "in-process", "multiprocess"],
                     help="umi run --executor (default auto)")
+    ap.add_argument("--decode-every-frame", action="store_true",
+                    help="ingest decodes every frame (UMI_DECODE_EVERY_FRAME=1), as for a stream of I and P frames "
+                         "only, whose frames are all references")
     ap.add_argument("--repeat", type=int, default=1,
                     help="chains to run, each between two floors (the machine's speed drifts): prints the median")
     args = ap.parse_args()
@@ -176,6 +179,8 @@ def run_chain(args: argparse.Namespace, root: Path, scene_dir: Path, videos: lis
     env = dict(os.environ, UMI_DATA=str(run_root), DAGSTER_HOME=str(run_root / "dagster_home"))
     if args.work_width:
         env["UMI_WORK_WIDTH"] = str(args.work_width)
+    if args.decode_every_frame:
+        env["UMI_DECODE_EVERY_FRAME"] = "1"
     umi = Path(sys.executable).with_name("umi")
     cpu_before = cpu_times()
     t = time.perf_counter()

@@ -14,6 +14,7 @@ packets' time stamps do not give each frame's index (a stream whose first packet
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -21,7 +22,11 @@ from pathlib import Path
 
 import av
 
-__all__ = ["DECODE_THREADS", "Decoded", "h264_is_reference", "recording_frames"]
+__all__ = ["DECODE_THREADS", "EVERY_FRAME", "Decoded", "h264_is_reference", "recording_frames"]
+
+#: ``UMI_DECODE_EVERY_FRAME=1``: decode every frame all the same (to compare, as for a stream of I and P frames only,
+#: or where a stream's non-reference marks are not to be trusted).
+EVERY_FRAME = os.environ.get("UMI_DECODE_EVERY_FRAME", "") not in ("", "0")
 
 #: Decoder threads for a recording at ingest (FFmpeg's frame and slice threads). More than the cores: while ingest's
 #: own thread resizes a frame and the proxy's encoder codes another, the decoder has frames in flight to fill the
@@ -86,7 +91,7 @@ def _file_frames(path: Path, base: int, keep_every: int, threads: int,
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
         stream.codec_context.thread_count = threads
-        length_size = _avcc_length_size(stream) if keep_every > 1 else None
+        length_size = _avcc_length_size(stream) if keep_every > 1 and not EVERY_FRAME else None
         rate, tb = stream.average_rate or stream.guessed_rate, stream.time_base
         ticks = 1 / (Fraction(rate) * Fraction(tb)) if rate and tb else None  # time stamp units a frame
         pts0: int | None = None  # the first packet's: the first frame shown
