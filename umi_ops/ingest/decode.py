@@ -8,8 +8,10 @@ no other frame is predicted from it, so leaving it out changes no other frame's 
 anything depends on how the camera encodes: x264's defaults (3 B-frames, B-pyramid), as the virtual HERO9 writes,
 make every odd frame such a picture, so at 59.94 fps with a 30 fps proxy half the frames are never decoded; a
 stream of I and P frames only has none and is decoded frame by frame as before. HEVC files are decoded frame by
-frame (their non-reference pictures are only so within a temporal sub-layer). Frames are never skipped when the
-packets' time stamps do not give each frame's index (a stream whose first packet is not its first frame shown).
+frame (their non-reference pictures are only so within a temporal sub-layer). A frame's number comes from its time
+stamp, counted from the file's first packet (its first frame shown, an I-frame, in the closed-GOP streams cameras
+and x264 write); were a frame the proxy keeps ever left out, the proxy says so and the video fails with that error
+(:meth:`umi_ops.ingest.proxy.ProxyWriter.add`), never a silent shift of frames.
 """
 
 from __future__ import annotations
