@@ -6,6 +6,7 @@ last one on the scene's critical path). The UI shows them as usual, one result p
 materialize its asset again.
 """
 
+import inspect
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -121,8 +122,6 @@ def specs(asset: str) -> list[AssetCheckSpec]:
 def results(asset: str, scene: str, **values: Any) -> Iterator[AssetCheckResult]:
     """The results of ``asset``'s checks on ``scene``; ``values``: the asset's output under its own name and
     the inputs the checks read, under theirs."""
-    import inspect
-
     for name, _, fn in CHECKS[asset]:
         args = {p: values[p] for p in inspect.signature(fn).parameters}
         yield _result(name, asset, scene, fn(**args))

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 
@@ -72,7 +72,6 @@ class Decoded:
     decoded: int = 0
     skipped: int = 0
     frames: int = 0  # the recording's frames seen (one packet each)
-    per_file: list[int] = field(default_factory=list)
 
 
 def recording_frames(paths: Sequence[str | Path], keep_every: int = 1, threads: int = DECODE_THREADS,
@@ -116,7 +115,6 @@ def _file_frames(path: Path, base: int, keep_every: int, threads: int,
                 stats.decoded += 1
                 yield base + k, frame
         stats.frames += n_packets
-        stats.per_file.append(n_packets)
 
 
 def _index(pts: int | None, pts0: int | None, ticks: Fraction | None) -> int | None:

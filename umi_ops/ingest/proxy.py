@@ -46,10 +46,12 @@ __all__ = [
 #: Width of the working resolution (pixels); the height keeps the recording's aspect ratio. The environment
 #: variable ``UMI_WORK_WIDTH`` sets another (``benchmarks/fidelity_speed.py --work-width`` measures them).
 WORK_WIDTH = int(os.environ.get("UMI_WORK_WIDTH", "640"))
-#: Frames a second the proxy keeps at most: every later stage looks at a recording at about 30 frames a second or
-#: fewer (tags, the SLAM front end, map keyframes; the inertial smoother carries the pose across the frames between),
-#: so a 59.94 fps recording's proxy holds every other frame (:func:`proxy_step`): half the resizing and encoding at
-#: ingest, half the decoding in every later stage. ``UMI_WORK_FPS`` sets another rate (0: every frame).
+#: Frames a second the proxy keeps at most: the stages look at fewer (tags, the SLAM front end and map keyframes at
+#: about 15; the inertial smoother carries the pose across the frames between), and episode steps take frames the
+#: proxy holds, at most 1/60 s from their grid times at 30 (UMI's bimanual sync). So a 59.94 fps recording's proxy
+#: holds every other frame (:func:`proxy_step`): half the resizing and encoding at ingest (ingest does not even
+#: decode the others where the stream allows, :mod:`umi_ops.ingest.decode`), half the decoding in every later stage.
+#: ``UMI_WORK_FPS`` sets another rate (0: every frame).
 WORK_FPS = float(os.environ.get("UMI_WORK_FPS", "30"))
 #: Constant quality of the proxy's H.264 (near-lossless at this size: 50 dB PSNR against the resized frame).
 PROXY_CRF = 12

@@ -36,7 +36,7 @@ U8 = NDArray[np.uint8]
 
 @dataclass(frozen=True)
 class LocalizeOptions:
-    refresh_every: int = 10  # SIFT matches against the map every this many looked-at frames (1/3 s at 30 fps)
+    refresh_every: int = 10  # SIFT matches against the map every this many looked-at frames (2/3 s at 15 fps)
     max_features: int = 1000  # SIFT features of a refresh frame (0: the map's MapOptions.max_features)
     min_tracked: int = 80  # fewer KLT-tracked points than this: refresh with SIFT now
     min_inliers: int = 25  # fewer inliers than this: no visual pose for the frame
